@@ -1,0 +1,61 @@
+"""The command line: ``python -m ocsop_lite SUBCOMMAND ...`` (``--help`` on each).
+
+Each subcommand lives in ``ocsop_lite/commands/<name>.py`` with two functions,
+``add_arguments(parser)`` and ``run(args) -> int``; this file only lists them.
+Errors a user can act on (``UserError``) print one line and exit with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import UserError
+
+# (name, module under ocsop_lite.commands, one-line help)
+COMMANDS = [
+    ("demo", "demo", "the main job: make data, train settings I and III, evaluate, write a report"),
+    ("make-data", "make_data", "write a synthetic data set in SemanticKITTI + KITTI-object layout"),
+    ("inspect", "inspect", "print what a SemanticKITTI or KITTI-object frame holds"),
+    ("train", "train", "train the three stages (or one) of a setting"),
+    ("predict", "predict", "write a SemanticKITTI prediction tree from a checkpoint"),
+    ("evaluate", "evaluate", "score a SemanticKITTI prediction tree against ground truth"),
+    ("ablation", "ablation", "train and evaluate settings I-IV (the paper's Table II)"),
+    ("bench", "bench", "speed, memory and the distance to the machine's limits"),
+]
+
+
+def build_parser(available_only: bool = True) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m ocsop_lite", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module, help_ in COMMANDS:
+        try:
+            mod = importlib.import_module(f"ocsop_lite.commands.{module}")
+        except ModuleNotFoundError as e:
+            if available_only and e.name == f"ocsop_lite.commands.{module}":
+                continue          # not built yet
+            raise
+        p = sub.add_parser(name, help=help_, description=help_)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args._run(args) or 0)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

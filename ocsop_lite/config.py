@@ -1,0 +1,261 @@
+"""Configuration: frozen dataclasses and the two named presets.
+
+Every number a module needs comes from here. Presets differ only in numbers:
+no module is special-cased for ``lite``.
+
+    cfg = get_config("lite")                       # CPU, seconds per step
+    cfg = get_config("full")                       # the paper's 256 x 256 x 32 grid
+    cfg = get_config("lite", scale=2)              # grid divisor between the two
+    cfg = override(cfg, "train.lr", 3e-4)          # one field, dotted path
+
+Conventions (SemanticKITTI / MonoScene): LiDAR frame, x forward, y left, z up, metres.
+The scene volume is 51.2 m x 51.2 m x 6.4 m with origin (0, -25.6, -2.0); at scale s the
+output grid is (256/s, 256/s, 32/s) voxels of 0.2*s m, index order (X, Y, Z).
+
+The paper says: 256x256x32 grid of 0.2 m voxels, 20 classes, objectness threshold 0.2,
+NMS IoU 0.7, three stages of 5 / 10 / 10 epochs.
+We chose (the paper is silent): every other number below; each field says why where
+the reason is not obvious, and docs/choices.md collects them.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+# --------------------------------------------------------------------------- scene
+FULL_DIMS = (256, 256, 32)          # SemanticKITTI SSC grid (X, Y, Z)
+FULL_VOXEL_SIZE = 0.2               # metres
+VOXEL_ORIGIN = (0.0, -25.6, -2.0)   # metres, LiDAR frame, corner of voxel (0, 0, 0)
+SCENE_SIZE = (51.2, 51.2, 6.4)      # metres
+CROP_W, CROP_H = 1220, 370          # MonoScene's top-left crop of KITTI cam-2 images
+NUM_CLASSES = 20                    # learning ids 0..19 (0 = empty), 255 = ignored
+IGNORE_INDEX = 255
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    scale: int = 4                   # output-grid divisor of the 256x256x32 grid: 1, 2 or 4
+    lift_divisor: int = 1            # lifting grid = output grid / lift_divisor (MonoScene KITTI: 2)
+
+    @property
+    def dims(self) -> tuple[int, int, int]:
+        """Output grid (X, Y, Z) of this preset."""
+        return tuple(d // self.scale for d in FULL_DIMS)  # type: ignore[return-value]
+
+    @property
+    def voxel_size(self) -> float:
+        return FULL_VOXEL_SIZE * self.scale
+
+    @property
+    def lift_dims(self) -> tuple[int, int, int]:
+        """Lifting grid (X', Y', Z') where 2D features become the 3D volume F3D."""
+        return tuple(d // self.lift_divisor for d in self.dims)  # type: ignore[return-value]
+
+    @property
+    def lift_voxel_size(self) -> float:
+        return self.voxel_size * self.lift_divisor
+
+    @property
+    def latent_dims(self) -> tuple[int, int, int]:
+        """U-Net latent: two 2x downsamplings of the lifting grid."""
+        return tuple(d // 4 for d in self.lift_dims)  # type: ignore[return-value]
+
+    @property
+    def origin(self) -> tuple[float, float, float]:
+        return VOXEL_ORIGIN
+
+
+@dataclass(frozen=True)
+class ImageConfig:
+    crop_w: int = CROP_W             # top-left crop of the raw image (pixels)
+    crop_h: int = CROP_H
+    resize: float = 0.25             # network input = crop * resize (lite: 305 x 92)
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)   # ImageNet statistics, as MonoScene
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        """(H, W) of the network input."""
+        return (int(round(self.crop_h * self.resize)), int(round(self.crop_w * self.resize)))
+
+
+@dataclass(frozen=True)
+class EDDConfig:
+    """Encoder with dual decoders (paper Sec. III-A)."""
+    enc_channels: tuple[int, ...] = (16, 32, 64, 96)   # residual stages, strides 2, 4, 8, 16
+    dec_channels: int = 32           # width of both decoders
+    feat_channels: int = 16          # C: content feature channels lifted to 3D
+    lift_scales: tuple[int, ...] = (2, 4, 8)   # decoder output strides used for lifting (summed)
+    depth_bins: int = 32             # D
+    depth_min: float = 2.0           # metres (camera z); the volume starts ~2-3 m ahead of cam-2
+    depth_max: float = 60.0          # beyond the farthest corner of the 51.2 m volume
+    depth_spacing: str = "lid"       # "uniform" | "lid" (CaDDN) | "sid" (spacing-increasing)
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """MonoScene-style 3D completion U-Net (paper Sec. III-A)."""
+    channels: tuple[int, int, int] = (16, 32, 48)   # lifting grid, 1/2, 1/4 (= latent)
+    head_dilations: tuple[int, ...] = (1, 2, 3)     # MonoScene's ASPP-like completion head
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """BEV heatmap detector (paper Sec. III-B)."""
+    classes: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")   # KITTI detection classes
+    bev_channels: int = 32           # shallow 2D CNN width
+    bev_layers: int = 3
+    mlp_hidden: int = 64             # the two 2-layer MLPs
+    top_k: int = 50                  # peaks taken from the heatmap
+    pos_radius: float = 1.0          # the paper: positive within 1 m of a GT centre
+    neg_radius: float = 2.0          # the paper: negative beyond 2 m
+    obj_threshold: float = 0.2       # the paper: objectness threshold at stage 3 / inference
+    nms_iou: float = 0.7             # the paper: NMS IoU threshold
+    max_boxes: int = 20              # boxes kept after NMS and fed to the fusion
+    heatmap_min_sigma: float = 0.8   # CenterPoint Gaussian radius floor, in BEV cells
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Box tokens + deformable 3D cross-attention (paper Sec. III-C)."""
+    dim: int = 48                    # query width (= latent channels by default)
+    heads: int = 4                   # M
+    points: int = 8                  # K sampling points per head
+    offset_scale: float = 2.0        # initial offset spread, latent voxels
+    footprint_margin: float = 0.5    # metres added around a box when splatting back
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    ce: float = 1.0                  # class-weighted cross-entropy (MonoScene)
+    sem_scal: float = 1.0            # MonoScene scene-class affinity, semantic
+    geo_scal: float = 1.0            # MonoScene scene-class affinity, geometric
+    depth: float = 1.0               # depth-bin cross-entropy (EDD depth decoder)
+    det_obj: float = 1.0             # L_obj
+    det_reg: float = 1.0             # L_reg
+    det_cls: float = 1.0             # L_cls
+    det_heatmap: float = 1.0         # Gaussian focal loss on the dense heatmap (our choice)
+    reg_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)  # p(3), s(3), sin, cos
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: tuple[int, int, int] = (5, 10, 10)   # the paper: stages 1 / 2 / 3
+    batch_size: int = 1
+    lr: float = 1e-4                 # MonoScene
+    weight_decay: float = 1e-4       # MonoScene
+    grad_clip: float = 10.0
+    seed: int = 0
+    num_workers: int = 0
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "lite"
+    grid: GridConfig = field(default_factory=GridConfig)
+    image: ImageConfig = field(default_factory=ImageConfig)
+    edd: EDDConfig = field(default_factory=EDDConfig)
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    det: DetectorConfig = field(default_factory=DetectorConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _lite() -> Config:
+    return Config(preset="lite")
+
+
+def _full() -> Config:
+    return Config(
+        preset="full",
+        grid=GridConfig(scale=1, lift_divisor=2),            # lift at 128x128x16, latent 32x32x4 (1/8)
+        image=ImageConfig(resize=1.0),                        # 1220 x 370
+        edd=EDDConfig(enc_channels=(32, 64, 128, 256), dec_channels=128, feat_channels=64,
+                      lift_scales=(1, 2, 4, 8), depth_bins=64),
+        unet=UNetConfig(channels=(64, 128, 256)),           # MonoScene's KITTI widths
+        det=DetectorConfig(bev_channels=128, mlp_hidden=256),
+        fusion=FusionConfig(dim=256),
+        train=TrainConfig(batch_size=1),
+    )
+
+
+PRESETS = {"lite": _lite, "full": _full}
+
+
+def get_config(preset: str = "lite", *, scale: int | None = None) -> Config:
+    """Return a preset, optionally with another grid divisor (``--scale 1|2|4``)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    if scale is not None:
+        if scale not in (1, 2, 4):
+            raise ValueError(f"--scale must be 1, 2 or 4 (grid divisor), got {scale}")
+        # keep the lifting grid at >= 8 voxels in Z for the two U-Net downsamplings
+        lift_div = 2 if scale == 1 else 1
+        cfg = dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, scale=scale, lift_divisor=lift_div))
+    validate(cfg)
+    return cfg
+
+
+def override(cfg: Config, path: str, value: Any) -> Config:
+    """Return ``cfg`` with one dotted field replaced, e.g. ``override(cfg, "train.lr", 1e-3)``."""
+    head, _, rest = path.partition(".")
+    if not hasattr(cfg, head):
+        raise KeyError(f"config has no field {head!r} (in {path!r})")
+    if rest:
+        return dataclasses.replace(cfg, **{head: override(getattr(cfg, head), rest, value)})
+    old = getattr(cfg, head)
+    if isinstance(old, tuple) and isinstance(value, str):
+        value = tuple(type(old[0])(v) for v in value.split(","))
+    elif isinstance(old, bool) and isinstance(value, str):
+        value = value.lower() in ("1", "true", "yes")
+    elif isinstance(old, (int, float, str)) and isinstance(value, str):
+        value = type(old)(value)
+    return dataclasses.replace(cfg, **{head: value})
+
+
+def parse_overrides(cfg: Config, items: list[str] | None) -> Config:
+    """Apply ``KEY=VALUE`` strings (CLI ``--set train.lr=3e-4``)."""
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        cfg = override(cfg, k.strip(), v.strip())
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    g = cfg.grid
+    for d, full in zip(g.dims, FULL_DIMS):
+        if d * g.scale != full:
+            raise ValueError(f"grid.scale={g.scale} does not divide the 256x256x32 grid")
+    for d in g.lift_dims:
+        if d % 4:
+            raise ValueError(f"lifting grid {g.lift_dims} must be divisible by 4 (two U-Net downsamplings)")
+    if cfg.fusion.dim <= 0 or cfg.fusion.dim % cfg.fusion.heads:
+        raise ValueError(f"fusion.dim={cfg.fusion.dim} must be positive and divisible by fusion.heads={cfg.fusion.heads}")
+    if cfg.det.pos_radius >= cfg.det.neg_radius:
+        raise ValueError("det.pos_radius must be below det.neg_radius")
+
+
+def config_from_dict(d: dict[str, Any]) -> Config:
+    """Inverse of ``Config.to_dict`` (lists become tuples); used by checkpoints."""
+    def build(klass, values):
+        kwargs = {}
+        for f in dataclasses.fields(klass):
+            if f.name not in values:
+                continue
+            v = values[f.name]
+            if dataclasses.is_dataclass(f.default_factory() if f.default_factory is not dataclasses.MISSING else None):
+                v = build(type(f.default_factory()), v)
+            elif isinstance(v, list):
+                v = tuple(v)
+            kwargs[f.name] = v
+        return klass(**kwargs)
+    return build(Config, d)
