@@ -142,6 +142,7 @@ class LossConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     epochs: tuple[int, int, int] = (5, 10, 10)   # the paper: stages 1 / 2 / 3
+    steps: tuple[int, int, int] | None = None     # if set, optimiser steps per stage instead of epochs
     batch_size: int = 1
     lr: float = 1e-4                 # MonoScene
     weight_decay: float = 1e-4       # MonoScene
@@ -167,7 +168,8 @@ class Config:
 
 
 def _lite() -> Config:
-    return Config(preset="lite")
+    # a CPU budget of a few hundred steps per stage; lr 1e-3 (see training.py)
+    return Config(preset="lite", train=TrainConfig(steps=(300, 300, 300), lr=1e-3))
 
 
 def _full() -> Config:

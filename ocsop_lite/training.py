@@ -1,0 +1,371 @@
+"""Progressive multi-task training: the paper's three stages (Sec. III-D), one plain loop.
+
+The paper says:
+  Stage 1 (5 epochs): detection branch off; train the feature-lifting backbone (EDD +
+      lifting) and the 3D completion U-Net.
+  Stage 2 (10 epochs): remove the U-Net, load the pre-trained backbone, add the detection
+      head; positive and negative boxes both feed the loss. The detection branch is
+      trained on KITTI 3D object (train split of Chen et al.).
+  Stage 3 (10 epochs): freeze the detection head, apply NMS (objectness > 0.2, IoU 0.7) to
+      select boxes, fuse them into the U-Net latent, fine-tune jointly.
+  Optimiser and learning rate are not given; MonoScene uses AdamW, lr 1e-4, wd 1e-4.
+
+We chose, because the paper is silent:
+  * In stage 2 the backbone is trained together with the head (the paper's "integrate the
+    detection head" with the backbone loaded, not frozen): the detector needs object cues
+    the SSC loss alone does not put into F3D. The U-Net is not run, so its weights stay
+    exactly as stage 1 left them.
+  * Stage 3 trains everything except the detection head (requires_grad False and eval mode,
+    a visible line in ``configure_stage``); the depth loss stays on.
+  * Budgets are counted in optimiser steps (``TrainConfig.steps``), which makes runs
+    reproducible and resumable to the same result; at ``full`` the steps default to the
+    paper's epochs times the data-set size. ``--minutes`` caps wall-clock on top (a run that
+    hits the cap stops early, saves its checkpoint and says so).
+  * lite: lr 1e-3 (AdamW, wd 1e-4) instead of MonoScene's 1e-4, because a lite run has a
+    few hundred CPU steps, not 25 epochs of SemanticKITTI; the comparison of the two rates
+    is in docs/choices.md.
+  * One checkpoint per stage (``stage{1,2,3}.pt``) plus ``last.pt`` written every
+    ``ckpt_every`` steps inside a stage; all atomic (temp + rename). A checkpoint holds the
+    weights, the optimiser, the config, the setting, the stage, the step, the RNG states
+    and the loss history; ``--resume`` continues from ``last.pt`` to the same weights an
+    uninterrupted run reaches (tests/test_training.py).
+  * A non-finite loss stops the run with the step number; the last good checkpoint stays.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import random
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from .config import Config, config_from_dict
+from .errors import UserError
+from .io_utils import atomic_save_torch
+
+STAGE_NAMES = {1: "backbone + U-Net", 2: "backbone + detection head", 3: "joint, detector frozen"}
+
+
+class TrainingError(UserError):
+    """Training cannot continue (non-finite loss, bad checkpoint, config mismatch)."""
+
+
+# --------------------------------------------------------------------------- devices
+def resolve_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {name}: CUDA is not available on this machine")
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2 ** 32))
+    torch.manual_seed(seed)
+
+
+def move_batch(batch: dict, device: torch.device) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if torch.is_tensor(v):
+            out[k] = v.to(device, non_blocking=True)
+        elif isinstance(v, list) and v and torch.is_tensor(v[0]):
+            out[k] = [t.to(device) for t in v]
+        else:
+            out[k] = v
+    return out
+
+
+# --------------------------------------------------------------------------- stages
+def stage_uses(setting: str, stage: int) -> bool:
+    """Which (setting, stage) pairs exist: settings III and IV have no detection branch."""
+    if stage == 1:
+        return True
+    return setting in ("I", "II")
+
+
+def configure_stage(model: torch.nn.Module, stage: int) -> list[torch.nn.Parameter]:
+    """Set requires_grad / train-eval modes for a stage; return the parameters to optimise."""
+    core = model.module if hasattr(model, "module") else model
+    model.train()
+    for p in core.parameters():
+        p.requires_grad_(True)
+    if stage == 3 and getattr(core, "detector", None) is not None:
+        core.detector.requires_grad_(False)      # the paper: freeze the detection head
+        core.detector.eval()                      # ... and its normalisation statistics
+    params = [p for p in core.parameters() if p.requires_grad]
+    return params
+
+
+def stage_loss(model, out: dict, batch: dict, cfg: Config, stage: int) -> dict[str, torch.Tensor]:
+    """The named loss terms of one stage (weights from cfg.loss); 'total' is their sum."""
+    from . import losses
+
+    core = model.module if hasattr(model, "module") else model
+    terms: dict[str, torch.Tensor] = {}
+    if stage in (1, 3):
+        terms.update(losses.ssc_losses(out, batch, cfg))
+    elif "depth_logits" in out and cfg.loss.depth > 0:
+        # stage 2 keeps the backbone's depth decoder honest while the head trains
+        terms.update({k: v for k, v in losses.ssc_losses(out, batch, cfg, ssc=False).items()})
+    if stage == 2:
+        from .model.detector import detection_loss
+
+        terms.update(detection_loss(out["det"], batch["boxes"], batch["box_labels"],
+                                    **core.detection_loss_kwargs()))
+    total = sum(terms.values())
+    terms = {k: v for k, v in terms.items()}
+    terms["total"] = total
+    return terms
+
+
+# --------------------------------------------------------------------------- checkpoints
+def save_checkpoint(path, *, model, optimizer, cfg: Config, setting: str, stage: int, step: int,
+                    done: bool, history: list, extra: dict | None = None) -> None:
+    core = model.module if hasattr(model, "module") else model
+    state = {
+        "format": "ocsop-lite-checkpoint-1",
+        "model": core.state_dict(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "config": cfg.to_dict(),
+        "setting": setting,
+        "stage": stage,
+        "step": step,
+        "done": done,
+        "history": history,
+        "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+    }
+    if extra:
+        state.update(extra)
+    atomic_save_torch(state, path)
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    path = Path(path)
+    if not path.exists():
+        raise TrainingError(f"{path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as e:  # truncated zip, pickle error, not a torch file ...
+        raise TrainingError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or ck.get("format") != "ocsop-lite-checkpoint-1":
+        raise TrainingError(f"{path}: not an ocsop-lite checkpoint (no 'format' tag)")
+    return ck
+
+
+def config_mismatch(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted names of config fields that differ between two ``Config.to_dict()`` dicts."""
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k, "<missing>"), b.get(k, "<missing>")
+        if isinstance(va, dict) and isinstance(vb, dict):
+            diffs += config_mismatch(va, vb, f"{prefix}{k}.")
+        elif (list(va) if isinstance(va, (list, tuple)) else va) != (list(vb) if isinstance(vb, (list, tuple)) else vb):
+            diffs.append(f"{prefix}{k}: checkpoint {va!r} vs model {vb!r}")
+    return diffs
+
+
+# Fields that change the network's structure; the others (training budget, loss weights,
+# thresholds) may differ between a checkpoint and the model it is loaded into.
+STRUCTURAL = ("grid", "image", "edd", "unet", "det.classes", "det.bev_channels", "det.bev_layers",
+              "det.mlp_hidden", "fusion.dim", "fusion.heads", "fusion.points")
+
+
+def load_into(model: torch.nn.Module, ck: dict, cfg: Config, path="checkpoint") -> None:
+    """Load weights, failing with the list of structural config fields that differ."""
+    diffs = [d for d in config_mismatch(ck["config"], cfg.to_dict())
+             if any(d.startswith(s) for s in STRUCTURAL)]
+    if diffs:
+        raise TrainingError(f"{path}: checkpoint was trained with another config: " + "; ".join(diffs))
+    core = model.module if hasattr(model, "module") else model
+    try:
+        core.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise TrainingError(f"{path}: weights do not fit the model of setting "
+                            f"{getattr(core, 'setting', '?')} (checkpoint setting {ck.get('setting')}): {e}") from None
+
+
+def model_from_checkpoint(path, device="cpu"):
+    """(model in eval mode, cfg, checkpoint dict) from a checkpoint file."""
+    from .model.ocsop import build_model
+
+    ck = load_checkpoint(path)
+    try:
+        cfg = config_from_dict(ck["config"])
+    except (TypeError, KeyError) as e:
+        raise TrainingError(f"{path}: config in checkpoint is unreadable ({e})") from None
+    model = build_model(cfg, setting=ck["setting"])
+    load_into(model, ck, cfg, path)
+    model.to(device).eval()
+    return model, cfg, ck
+
+
+# --------------------------------------------------------------------------- data order
+def epoch_order(n: int, seed: int, stage: int, epoch: int, rank: int = 0, world: int = 1) -> list[int]:
+    """Deterministic shuffled order of one epoch (this rank's share), reproducible on resume."""
+    g = torch.Generator().manual_seed(seed * 1000 + stage * 100 + epoch)
+    perm = torch.randperm(n, generator=g).tolist()
+    return perm[rank::world]
+
+
+def batches(dataset, batch_size: int, seed: int, stage: int, start_step: int, collate,
+            rank: int = 0, world: int = 1, num_workers: int = 0) -> Iterator[tuple[int, dict]]:
+    """Yield (step, batch) forever, starting at ``start_step``; epochs reshuffle deterministically."""
+    n = len(dataset)
+    if n == 0:
+        raise UserError("the training set is empty")
+    per_epoch = max(1, len(range(rank, n, world)) // batch_size)
+    step = start_step
+    while True:
+        epoch, within = divmod(step, per_epoch)
+        order = epoch_order(n, seed, stage, epoch, rank, world)
+        idx = order[within * batch_size:(within + 1) * batch_size]
+        subset = torch.utils.data.Subset(dataset, idx)
+        loader = DataLoader(subset, batch_size=batch_size, shuffle=False, collate_fn=collate,
+                            num_workers=num_workers)
+        for b in loader:
+            yield step, b
+        step += 1
+
+
+# --------------------------------------------------------------------------- the loop
+@dataclasses.dataclass
+class StageResult:
+    stage: int
+    steps: int
+    seconds: float
+    history: list
+    stopped_early: bool
+    checkpoint: str
+
+
+def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: int, steps: int,
+                out_dir, device: torch.device, resume: bool = False, minutes: float | None = None,
+                ckpt_every: int = 50, log_every: int = 10, progress: bool = True,
+                rank: int = 0, world: int = 1, on_step: Callable | None = None) -> StageResult:
+    """Run one stage for ``steps`` optimiser steps. Writes ``stage{stage}.pt`` at the end."""
+    from tqdm.auto import tqdm
+
+    out_dir = Path(out_dir)
+    core = model.module if hasattr(model, "module") else model
+    params = configure_stage(model, stage)
+    opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    start, history = 0, []
+    last = out_dir / "last.pt"
+    if resume and last.exists():
+        ck = load_checkpoint(last)
+        if ck["stage"] == stage and not ck["done"]:
+            load_into(model, ck, cfg, last)
+            opt.load_state_dict(ck["optimizer"])
+            start, history = ck["step"], ck["history"]
+            torch.set_rng_state(ck["rng"]["torch"])
+            np.random.set_state(ck["rng"]["numpy"])
+            random.setstate(ck["rng"]["python"])
+    use_amp = device.type == "cuda"
+    t0 = time.perf_counter()
+    stopped = False
+    bar = tqdm(total=steps, initial=start, desc=f"stage {stage} ({STAGE_NAMES[stage]})",
+               disable=not progress or rank != 0, dynamic_ncols=True, leave=True)
+    step = start
+    if start < steps:
+        for step, batch in batches(dataset, cfg.train.batch_size, cfg.train.seed, stage, start, collate,
+                                   rank, world, cfg.train.num_workers):
+            batch = move_batch(batch, device)
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+                out = model(batch, stage=stage)
+                terms = stage_loss(model, out, batch, cfg, stage)
+            loss = terms["total"]
+            if not torch.isfinite(loss):
+                bad = {k: float(v) for k, v in terms.items()}
+                raise TrainingError(f"stage {stage}: non-finite loss at step {step} ({bad}); "
+                                    f"the last good checkpoint is {last if last.exists() else 'none'}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.train.grad_clip:
+                torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
+            opt.step()
+            rec = {"step": step, **{k: round(float(v), 5) for k, v in terms.items()}}
+            history.append(rec)
+            if on_step:
+                on_step(rec)
+            bar.update(1)
+            if step % log_every == 0:
+                bar.set_postfix({k: f"{v:.3f}" for k, v in rec.items() if k != "step"}, refresh=False)
+            done_steps = step + 1
+            if rank == 0 and done_steps % ckpt_every == 0 and done_steps < steps:
+                save_checkpoint(last, model=model, optimizer=opt, cfg=cfg, setting=setting, stage=stage,
+                                step=done_steps, done=False, history=history)
+            if done_steps >= steps:
+                break
+            if minutes is not None and time.perf_counter() - t0 > minutes * 60:
+                stopped = True
+                break
+        step = done_steps
+    bar.close()
+    final = out_dir / f"stage{stage}.pt"
+    if rank == 0:
+        save_checkpoint(final, model=model, optimizer=opt, cfg=cfg, setting=setting, stage=stage,
+                        step=step, done=True, history=history, extra={"stopped_early": stopped})
+        save_checkpoint(last, model=model, optimizer=opt, cfg=cfg, setting=setting, stage=stage,
+                        step=step, done=True, history=history)
+    return StageResult(stage, step, time.perf_counter() - t0, history, stopped, str(final))
+
+
+def default_steps(cfg: Config, n_frames: int, stage: int) -> int:
+    """Steps of a stage: cfg.train.steps when set, else the paper's epochs x frames / batch."""
+    if cfg.train.steps is not None:
+        return int(cfg.train.steps[stage - 1])
+    return int(math.ceil(cfg.train.epochs[stage - 1] * n_frames / cfg.train.batch_size))
+
+
+def train(cfg: Config, *, setting: str, ssc_dataset, det_dataset, collate, out_dir, stages=(1, 2, 3),
+          device: torch.device | str = "cpu", resume: bool = False, minutes: float | None = None,
+          progress: bool = True, rank: int = 0, world: int = 1, wrap: Callable | None = None) -> dict:
+    """Train the stages of ``setting`` in order; returns {stage: StageResult}.
+
+    ssc_dataset: SemanticKITTI frames (stages 1 and 3); det_dataset: frames with boxes
+    (stage 2; KITTI object in the paper). ``wrap`` wraps the model (DDP).
+    """
+    from .model.ocsop import build_model
+
+    device = resolve_device(device) if isinstance(device, str) else device
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(cfg.train.seed)
+    model = build_model(cfg, setting=setting).to(device)
+    if wrap is not None:
+        model = wrap(model)
+    results = {}
+    budget_left = minutes
+    for stage in stages:
+        if not stage_uses(setting, stage):
+            continue
+        final = out_dir / f"stage{stage}.pt"
+        if resume and final.exists():
+            ck = load_checkpoint(final)
+            load_into(model, ck, cfg, final)
+            results[stage] = StageResult(stage, ck["step"], 0.0, ck["history"], ck.get("stopped_early", False), str(final))
+            continue
+        ds = det_dataset if stage == 2 else ssc_dataset
+        if ds is None:
+            raise UserError(f"stage {stage} of setting {setting} needs a data set with "
+                            f"{'3D boxes' if stage == 2 else 'voxel labels'}")
+        steps = default_steps(cfg, len(ds), stage)
+        share = None
+        if budget_left is not None:
+            todo = [s for s in stages if s >= stage and stage_uses(setting, s)]
+            weights = {s: default_steps(cfg, 1, s) or 1 for s in todo}
+            share = budget_left * weights[stage] / sum(weights.values())
+        r = train_stage(model, ds, collate, cfg, setting=setting, stage=stage, steps=steps, out_dir=out_dir,
+                        device=device, resume=resume, minutes=share, progress=progress, rank=rank, world=world)
+        if budget_left is not None:
+            budget_left = max(0.0, budget_left - r.seconds / 60)
+        results[stage] = r
+    return results
