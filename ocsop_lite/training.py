@@ -249,13 +249,20 @@ class StageResult:
 def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: int, steps: int,
                 out_dir, device: torch.device, resume: bool = False, minutes: float | None = None,
                 ckpt_every: int = 50, log_every: int = 10, progress: bool = True,
-                rank: int = 0, world: int = 1, on_step: Callable | None = None) -> StageResult:
-    """Run one stage for ``steps`` optimiser steps. Writes ``stage{stage}.pt`` at the end."""
+                rank: int = 0, world: int = 1, on_step: Callable | None = None,
+                wrap: Callable | None = None) -> StageResult:
+    """Run one stage for ``steps`` optimiser steps. Writes ``stage{stage}.pt`` at the end.
+
+    ``model`` is the bare module; ``wrap`` (e.g. DistributedDataParallel) is applied after
+    the stage's requires_grad flags are set, because DDP records them when it is built.
+    """
     from tqdm.auto import tqdm
 
     out_dir = Path(out_dir)
     core = model.module if hasattr(model, "module") else model
-    params = configure_stage(model, stage)
+    params = configure_stage(core, stage)
+    if wrap is not None:
+        model = wrap(core)
     opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     start, history = 0, []
     last = out_dir / "last.pt"
@@ -340,8 +347,6 @@ def train(cfg: Config, *, setting: str, ssc_dataset, det_dataset, collate, out_d
     out_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(cfg.train.seed)
     model = build_model(cfg, setting=setting).to(device)
-    if wrap is not None:
-        model = wrap(model)
     results = {}
     budget_left = minutes
     for stage in stages:
@@ -364,8 +369,10 @@ def train(cfg: Config, *, setting: str, ssc_dataset, det_dataset, collate, out_d
             weights = {s: default_steps(cfg, 1, s) or 1 for s in todo}
             share = budget_left * weights[stage] / sum(weights.values())
         r = train_stage(model, ds, collate, cfg, setting=setting, stage=stage, steps=steps, out_dir=out_dir,
-                        device=device, resume=resume, minutes=share, progress=progress, rank=rank, world=world)
+                        device=device, resume=resume, minutes=share, progress=progress, rank=rank, world=world,
+                        wrap=wrap)
         if budget_left is not None:
             budget_left = max(0.0, budget_left - r.seconds / 60)
         results[stage] = r
+    results["model"] = model
     return results

@@ -1,0 +1,86 @@
+"""Running a trained model: predictions, in-memory evaluation, the benchmark's prediction tree.
+
+The model predicts on the preset's output grid (lite 64x64x8). For the official tree the
+labels are upsampled to 256x256x32 by nearest neighbour (each lite voxel becomes a 4x4x4
+block), mapped to raw ids with learning_map_inv and written as uint16, one file a frame.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import Config
+
+
+@torch.no_grad()
+def predict_batch(model, batch: dict) -> dict:
+    """Forward in eval mode; returns the model output plus ``pred`` (B, X, Y, Z) int64."""
+    model.eval()
+    out = model(batch, stage=3)
+    out["pred"] = out["ssc_logits"].argmax(dim=1)
+    return out
+
+
+def iterate(dataset, collate, batch_size: int = 1):
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
+    yield from loader
+
+
+@torch.no_grad()
+def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progress: bool = False,
+                   with_detection: bool = True) -> dict:
+    """SSC metrics on the preset grid (whole volume and camera FoV) and detection AP.
+
+    Returns ``{"all": metrics, "fov": metrics, "detection": ap dict or None, "frames": n}``
+    with the fields of ``evaluation.SSCMetrics.compute`` (percent).
+    """
+    from tqdm.auto import tqdm
+
+    from .evaluation import SSCMetrics
+    from .training import move_batch
+
+    m_all, m_fov = SSCMetrics(), SSCMetrics()
+    det_pred, det_gt = [], []
+    n = 0
+    for batch in tqdm(iterate(dataset, collate), total=len(dataset), desc="evaluate", disable=not progress):
+        batch = move_batch(batch, torch.device(device))
+        out = predict_batch(model, batch)
+        pred = out["pred"].cpu().numpy()
+        target = batch["target"].cpu().numpy()
+        fov = batch["fov_mask_out"].cpu().numpy()
+        for b in range(pred.shape[0]):
+            m_all.add(pred[b], target[b])
+            m_fov.add(pred[b], target[b], mask=fov[b])
+            n += 1
+            if with_detection and "boxes" in out:
+                det_pred.append({"boxes": out["boxes"][b].cpu().numpy(), "scores": out["scores"][b].cpu().numpy(),
+                                 "labels": out["labels"][b].cpu().numpy()})
+                det_gt.append({"boxes": batch["boxes"][b].cpu().numpy(), "labels": batch["box_labels"][b].cpu().numpy()})
+    result = {"all": m_all.compute(), "fov": m_fov.compute(), "frames": n, "detection": None}
+    if det_pred:
+        from .detection_eval import evaluate_detections
+
+        result["detection"] = evaluate_detections(det_pred, det_gt, classes=cfg.det.classes)
+    return result
+
+
+@torch.no_grad()
+def write_prediction_tree(model, dataset, collate, cfg: Config, out_root, *, device="cpu",
+                          progress: bool = True) -> int:
+    """Predict every frame of ``dataset`` and write ``out_root/sequences/SS/predictions/NNNNNN.label``."""
+    from tqdm.auto import tqdm
+
+    from .evaluation import upsample_labels, write_prediction_tree as write_one
+    from .training import move_batch
+
+    n = 0
+    for batch in tqdm(iterate(dataset, collate), total=len(dataset), desc="predict", disable=not progress):
+        batch = move_batch(batch, torch.device(device))
+        pred = predict_batch(model, batch)["pred"].cpu().numpy().astype(np.uint8)
+        for b, meta in enumerate(batch["meta"]):
+            full = upsample_labels(pred[b], cfg.grid.scale)
+            write_one(Path(out_root), meta["sequence"], meta["frame"], full)
+            n += 1
+    return n
