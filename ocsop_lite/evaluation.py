@@ -1,0 +1,498 @@
+"""Evaluation: semantic scene completion metrics as the official SemanticKITTI script
+computes them, restricted to the camera FoV as well, and detection AP of the object branch.
+
+The paper says (Sec. IV-B, Tables I and II): IoU "focuses solely on the occupancy status",
+mIoU is the mean of the per-class IoUs of the 19 semantic classes, "all IoU calculations
+exclude the unknown category"; mIoU_obj is the mean over the 8 object classes (car ..
+motorcyclist, learning ids 1-8) and, by symmetry, mIoU_bg over the 11 background classes
+(road .. traffic-sign, ids 9-19). It does not say more, so we follow semantic-kitti-api's
+``evaluate_completion.py`` + ``auxiliary/np_ioueval.py`` (the benchmark server's code):
+
+* raw ids of both ground truth and prediction are mapped with ``learning_map``, where a raw
+  id mapping to 0 other than raw 0 becomes 255 ("unlabelled", not "empty");
+  ``classes.to_learning`` is exactly that map;
+* voxels whose ground truth is 255 or whose ``.invalid`` bit is set are ignored;
+* ONE confusion matrix ``conf[pred, gt]`` (20 x 20, rows = prediction, columns = ground
+  truth, the API's order) is accumulated over every frame of the split; per-frame scores
+  are never averaged;
+* per-class IoU_c = TP / (TP + FP + FN) from that matrix, mIoU = mean over classes 1..19;
+* completion (geometry): occupied = class != 0, so with ``o = 1:``
+  precision = sum(conf[o, o]) / sum(conf[o, :]), recall = sum(conf[o, o]) / sum(conf[:, o]),
+  IoU = sum(conf[o, o]) / (sum(conf) - conf[0, 0]).
+
+Where we differ, and why (the API does not say what a 0/0 means):
+
+* A class with neither ground truth nor prediction has IoU 0/0. The API adds 1e-15 to the
+  union, so it scores such a class 0 and still averages it into the mean over all 19
+  classes (the server does the same). On the real validation split every class is
+  present, so this never matters there; on a small synthetic split it would punish a
+  model for a class the data does not contain. We chose ``absent="nan"`` by default:
+  such a class is reported as NaN (``null`` in JSON, "-" in tables) and left out of the
+  means; ``absent="zero"`` reproduces the API exactly. A class the model predicts but the
+  ground truth never contains has FP > 0 and IoU 0 either way. Precision / recall /
+  completion IoU follow the same rule when their denominator is 0 (the API gives 0 there).
+* A prediction voxel whose raw id maps to 255 (e.g. raw 52 "other-structure", or an id the
+  yaml does not know) on an evaluated voxel makes the API crash with an IndexError
+  (``np.add.at`` into the 20 x 20 matrix). We raise a ``DataFormatError`` naming the file
+  and an offending id instead. On ignored voxels anything is allowed, as in the API.
+* FoV-restricted metrics (MonoScene reports them on the validation set): the same
+  computation over only the voxels whose centre projects into the 1220 x 370 crop with
+  z > 0 (``geometry.fov_mask`` with the sequence's calib: K = P2[:3, :3], T = Tr).
+* All metrics are returned in percent (as the paper's tables print them).
+
+Detection AP (``detection_ap``): the paper trains the branch on KITTI object detection but
+reports no AP. We score it the KITTI way, as the most familiar choice: per class, greedy
+matching of detections in descending score to the unmatched ground-truth box of the same
+class with the highest rotated IoU >= threshold (KITTI: Car 0.7, Pedestrian/Cyclist 0.5),
+bird's-eye-view or 3D IoU, and AP over the 40 recall positions 1/40 .. 1 with interpolated
+precision (KITTI's AP|R40). We do not split by KITTI difficulty (easy/moderate/hard): the
+synthetic world has no 2D-box heights or occlusion levels that would make it meaningful.
+
+Shapes: volumes are (X, Y, Z) learning ids, index order of the grid (any equal shapes work,
+e.g. (B, X, Y, Z) batches); boxes are LiDAR (N, 7) [x, y, z, l, w, h, yaw].
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import classes
+from .classes import BACKGROUND, CLASS_NAMES, FOREGROUND, IGNORE, NUM_CLASSES
+from .config import CROP_H, CROP_W, FULL_DIMS, FULL_VOXEL_SIZE, VOXEL_ORIGIN
+from .errors import DataFormatError
+
+METRIC_KEYS = ("iou", "precision", "recall", "miou", "miou_obj", "miou_bg")
+PRED_BYTES = int(np.prod(FULL_DIMS)) * 2          # uint16 per voxel, 4 MiB (= semantic_kitti.LABEL_BYTES)
+
+
+def _to_numpy(a, name: str) -> np.ndarray:
+    if hasattr(a, "detach"):                         # torch tensor, without importing torch
+        a = a.detach().cpu().numpy()
+    a = np.asarray(a)
+    if a.dtype.kind not in "uib":
+        raise ValueError(f"{name}: expected an integer array, got dtype {a.dtype}")
+    return a
+
+
+# --------------------------------------------------------------------------- confusion
+def confusion_matrix(pred, target, mask=None, *, name: str = "pred") -> np.ndarray:
+    """Confusion counts ``conf[p, g]`` (20, 20) int64 over the voxels with ``target != 255``
+    (and ``mask`` when given). Rows = prediction, columns = ground truth (the API's order).
+
+    pred: learning ids 0..19 (255 allowed only where ignored); target: 0..19 or 255;
+    mask: bool of the same shape, False = not evaluated. Vectorised with one bincount;
+    ``confusion_matrix_reference`` is the per-voxel loop it is tested against.
+    """
+    pred = _to_numpy(pred, name)
+    target = _to_numpy(target, "target")
+    if pred.shape != target.shape:
+        raise ValueError(f"{name} has shape {pred.shape} but target has {target.shape}")
+    keep = target != IGNORE
+    if mask is not None:
+        mask = np.asarray(mask.detach().cpu().numpy() if hasattr(mask, "detach") else mask)
+        if mask.shape != target.shape or mask.dtype != bool:
+            raise ValueError(f"mask must be bool of shape {target.shape}, got {mask.dtype} {mask.shape}")
+        keep &= mask
+    p = pred[keep].astype(np.int64)                  # (n,) evaluated voxels
+    g = target[keep].astype(np.int64)
+    if g.size and (g.min() < 0 or g.max() >= NUM_CLASSES):
+        raise ValueError(f"target holds ids outside 0..{NUM_CLASSES - 1} and {IGNORE}: "
+                         f"{sorted(set(np.unique(g[(g < 0) | (g >= NUM_CLASSES)]).tolist()))[:5]}")
+    bad = (p < 0) | (p >= NUM_CLASSES)
+    if bad.any():
+        raise ValueError(f"{name} holds {int(bad.sum())} evaluated voxels with ids outside "
+                         f"0..{NUM_CLASSES - 1} (e.g. {int(p[bad][0])})")
+    counts = np.bincount(p * NUM_CLASSES + g, minlength=NUM_CLASSES * NUM_CLASSES)
+    return counts.reshape(NUM_CLASSES, NUM_CLASSES)  # (pred, gt)
+
+
+def confusion_matrix_reference(pred, target, mask=None) -> np.ndarray:
+    """Slow, obviously correct version of ``confusion_matrix``: one voxel at a time."""
+    pred, target = np.asarray(pred), np.asarray(target)
+    conf = np.zeros((NUM_CLASSES, NUM_CLASSES), dtype=np.int64)
+    for idx in np.ndindex(target.shape):
+        if target[idx] == IGNORE or (mask is not None and not mask[idx]):
+            continue
+        conf[int(pred[idx]), int(target[idx])] += 1
+    return conf
+
+
+def _ratio(num, den, absent: str) -> float:
+    if den == 0:
+        return float("nan") if absent == "nan" else 0.0
+    return 100.0 * float(num) / float(den)
+
+
+def _mean(values) -> float:
+    v = np.asarray(values, dtype=np.float64)
+    v = v[~np.isnan(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
+def metrics_from_confusion(conf, absent: str = "nan") -> dict:
+    """Scores (percent) from a (20, 20) ``conf[pred, gt]`` matrix.
+
+    Returns ``{"iou", "precision", "recall", "miou", "miou_obj", "miou_bg",
+    "per_class": {name: IoU}, "n_voxels", "confusion"}``. ``absent``: "nan" (default, a
+    0/0 score is NaN and left out of the means) or "zero" (the API: 0 and averaged in).
+    """
+    if absent not in ("nan", "zero"):
+        raise ValueError(f"absent must be 'nan' or 'zero', got {absent!r}")
+    conf = np.asarray(conf, dtype=np.int64)
+    if conf.shape != (NUM_CLASSES, NUM_CLASSES):
+        raise ValueError(f"confusion matrix must be ({NUM_CLASSES}, {NUM_CLASSES}), got {conf.shape}")
+    tp = np.diag(conf)
+    fp = conf.sum(axis=1) - tp                       # predicted c, ground truth other
+    fn = conf.sum(axis=0) - tp                       # ground truth c, predicted other
+    per_class = {CLASS_NAMES[c]: _ratio(tp[c], tp[c] + fp[c] + fn[c], absent) for c in range(1, NUM_CLASSES)}
+    ious = [per_class[CLASS_NAMES[c]] for c in range(1, NUM_CLASSES)]
+    occ_tp = conf[1:, 1:].sum()                      # predicted occupied & occupied
+    return {
+        "iou": _ratio(occ_tp, conf.sum() - conf[0, 0], absent),
+        "precision": _ratio(occ_tp, conf[1:, :].sum(), absent),
+        "recall": _ratio(occ_tp, conf[:, 1:].sum(), absent),
+        "miou": _mean(ious),
+        "miou_obj": _mean([per_class[CLASS_NAMES[c]] for c in FOREGROUND]),
+        "miou_bg": _mean([per_class[CLASS_NAMES[c]] for c in BACKGROUND]),
+        "per_class": per_class,
+        "n_voxels": int(conf.sum()),
+        "confusion": conf.tolist(),
+    }
+
+
+class SSCMetrics:
+    """Accumulates one confusion matrix over a split (and one over the FoV) and scores it.
+
+        m = SSCMetrics()
+        for batch, out in ...:
+            m.add(out["ssc_logits"].argmax(1), batch["target"], mask=batch["fov_mask_out"])
+        res = m.compute()      # {"all": {...}, "fov": {...} or None, "n_frames": int}
+
+    ``add(pred, target, mask=None)``: pred/target learning ids of equal shape ((X, Y, Z) or
+    a (B, X, Y, Z) batch, numpy or torch), target 255 = ignored; ``mask`` the FoV (bool,
+    same shape): voxels outside it count in "all" and not in "fov". Either every call
+    passes a mask or none does.
+    """
+
+    def __init__(self, absent: str = "nan"):
+        self.absent = absent
+        self.reset()
+
+    def reset(self) -> None:
+        self.conf = np.zeros((NUM_CLASSES, NUM_CLASSES), dtype=np.int64)
+        self.conf_fov = np.zeros((NUM_CLASSES, NUM_CLASSES), dtype=np.int64)
+        self.n_frames = 0
+        self._with_mask: bool | None = None
+
+    def add(self, pred, target, mask=None) -> None:
+        has = mask is not None
+        if self._with_mask is not None and has != self._with_mask:
+            raise ValueError("SSCMetrics.add: pass the FoV mask on every call or on none")
+        self._with_mask = has
+        self.conf += confusion_matrix(pred, target)
+        if has:
+            self.conf_fov += confusion_matrix(pred, target, mask)
+        shape = np.shape(target)
+        self.n_frames += int(np.prod(shape[:-3])) if len(shape) > 3 else 1
+
+    def merge(self, other: "SSCMetrics") -> None:
+        """Add another accumulator's counts (e.g. from another DDP rank)."""
+        self.conf += other.conf
+        self.conf_fov += other.conf_fov
+        self.n_frames += other.n_frames
+
+    def compute(self) -> dict:
+        return {
+            "all": metrics_from_confusion(self.conf, self.absent),
+            "fov": metrics_from_confusion(self.conf_fov, self.absent) if self._with_mask else None,
+            "n_frames": self.n_frames,
+            "absent": self.absent,
+        }
+
+
+# --------------------------------------------------------------------------- label volumes
+def upsample_labels(pred, factor: int) -> np.ndarray:
+    """Nearest-neighbour upsampling of a label volume (X, Y, Z) -> (X*f, Y*f, Z*f).
+
+    Used to write lite predictions (64 x 64 x 8) on the benchmark's 256 x 256 x 32 grid:
+    every fine voxel takes its coarse voxel's label (coarse voxel i covers fine voxels
+    i*f .. i*f + f - 1 on each axis, as ``geometry.downsample_labels`` groups them).
+    """
+    pred = _to_numpy(pred, "pred")
+    if pred.ndim != 3:
+        raise ValueError(f"pred must be (X, Y, Z), got {pred.shape}")
+    if int(factor) != factor or factor < 1:
+        raise ValueError(f"factor must be a positive integer, got {factor}")
+    f = int(factor)
+    out = np.repeat(np.repeat(np.repeat(pred, f, axis=0), f, axis=1), f, axis=2)
+    return out                                        # (X*f, Y*f, Z*f)
+
+
+def write_prediction_tree(pred_root, seq: str, frame: str, learning_volume_256) -> Path:
+    """Write ``pred_root/sequences/SS/predictions/NNNNNN.label`` (uint16 raw ids, atomic).
+
+    learning_volume_256: (256, 256, 32) learning ids 0..19 (255 is written as raw 0).
+    """
+    from .data import semantic_kitti as sk
+
+    vol = _to_numpy(learning_volume_256, "learning_volume_256")
+    if vol.shape != tuple(FULL_DIMS):
+        raise ValueError(f"learning_volume_256 must be {tuple(FULL_DIMS)}, got {vol.shape} "
+                         "(use upsample_labels for coarser grids)")
+    return sk.write_prediction(pred_root, str(seq), str(frame), vol)   # to_raw + atomic uint16
+
+
+# --------------------------------------------------------------------------- trees
+def prediction_path(pred_root, seq: str, frame: str) -> Path:
+    from .data.semantic_kitti import prediction_path as _pp
+
+    return _pp(pred_root, str(seq), str(frame))
+
+
+def prediction_sequences(pred_root) -> list[str]:
+    """Sequences of a prediction tree: ``sequences/SS`` folders holding ``predictions/``."""
+    base = Path(pred_root) / "sequences"
+    if not base.is_dir():
+        raise DataFormatError(base, "no such folder (expected PRED/sequences/SS/predictions/NNNNNN.label)")
+    seqs = sorted(p.name for p in base.iterdir() if (p / "predictions").is_dir())
+    if not seqs:
+        raise DataFormatError(base, "holds no SS/predictions/ folder")
+    return seqs
+
+
+def ground_truth_frames(gt_root, seq: str) -> list[str]:
+    """Frames with a voxel label, as the official script lists them (``voxels/*.label``)."""
+    vox = Path(gt_root) / "sequences" / str(seq) / "voxels"
+    if not vox.is_dir():
+        raise DataFormatError(vox, f"no ground-truth folder for sequence {seq}")
+    frames = sorted(p.stem for p in vox.glob("*.label"))
+    if not frames:
+        raise DataFormatError(vox, f"holds no .label ground truth for sequence {seq}")
+    return frames
+
+
+def sequence_fov_mask(gt_root, seq: str) -> np.ndarray:
+    """(256, 256, 32) bool: voxels in the FoV of cam-2 for this sequence's calib.txt."""
+    from .data import semantic_kitti as sk
+
+    from .geometry import fov_mask
+
+    calib = sk.read_calib(sk.frame_paths(gt_root, str(seq), "000000")["calib"])
+    K, T = sk.cam_params(calib)                      # P2[:3, :3] (3, 3), Tr (4, 4)
+    return fov_mask(T, K, dims=FULL_DIMS,
+                    voxel_size=FULL_VOXEL_SIZE, origin=VOXEL_ORIGIN, img_w=CROP_W, img_h=CROP_H)
+
+
+def check_prediction_tree(pred_root, gt_root, sequences) -> list[tuple[str, str]]:
+    """Every ground-truth frame must have a prediction of the right size; raise before
+    anything is scored. Returns the (seq, frame) pairs to evaluate."""
+    pairs, missing, wrong = [], [], []
+    for seq in sequences:
+        for frame in ground_truth_frames(gt_root, seq):
+            p = prediction_path(pred_root, seq, frame)
+            if not p.is_file():
+                missing.append(p)
+            elif p.stat().st_size != PRED_BYTES:
+                wrong.append((p, p.stat().st_size))
+            pairs.append((seq, frame))
+    if wrong:
+        p, n = wrong[0]
+        more = f" (and {len(wrong) - 1} more)" if len(wrong) > 1 else ""
+        raise DataFormatError(p, f"has {n} bytes, expected {PRED_BYTES} (256x256x32 uint16 raw ids){more}")
+    if missing:
+        more = f" (and {len(missing) - 1} more of {len(pairs)} ground-truth frames)" if len(missing) > 1 else ""
+        raise DataFormatError(missing[0], f"missing: every ground-truth frame needs a prediction{more}")
+    return pairs
+
+
+def evaluate_tree(pred_root, gt_root, sequences=None, *, fov: bool = True, absent: str = "nan",
+                  progress: bool = False) -> dict:
+    """Score a SemanticKITTI prediction tree against a ground-truth tree.
+
+    pred_root/sequences/SS/predictions/NNNNNN.label (uint16 raw ids) against
+    gt_root/sequences/SS/voxels/NNNNNN.{label,invalid} (+ calib.txt for the FoV). Every
+    GT frame of the chosen sequences (default: the sequences present in the prediction
+    tree) must have a prediction; all files are checked before anything is scored.
+    Returns ``{"all", "fov" (None if fov=False), "n_frames", "sequences", "absent"}``.
+    """
+    from .data import semantic_kitti as sk
+
+    sequences = [str(s) for s in (sequences or prediction_sequences(pred_root))]
+    pairs = check_prediction_tree(pred_root, gt_root, sequences)
+    fov_masks = {s: sequence_fov_mask(gt_root, s) for s in sequences} if fov else {}
+    metrics = SSCMetrics(absent=absent)
+    it = pairs
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(pairs, desc="evaluate", unit="frame")
+    for seq, frame in it:
+        gt = sk.frame_paths(gt_root, seq, frame)
+        target = classes.to_learning(sk.read_label(gt["label"]))               # (256, 256, 32)
+        target[sk.read_bits(gt["invalid"])] = IGNORE
+        ppath = prediction_path(pred_root, seq, frame)
+        pred = classes.to_learning(sk.read_label(ppath))                        # (256, 256, 32)
+        bad = (pred == IGNORE) & (target != IGNORE)
+        if bad.any():
+            raw = sk.read_label(ppath)[bad]
+            raise DataFormatError(ppath, f"{int(bad.sum())} evaluated voxels hold raw ids that are no "
+                                  f"SemanticKITTI class (e.g. {int(raw[0])}); write learning_map_inv ids")
+        metrics.add(pred, target, mask=fov_masks.get(seq) if fov else None)
+    res = metrics.compute()
+    res["sequences"] = sequences
+    return res
+
+
+# --------------------------------------------------------------------------- detection AP
+def _bev_polygon(box):
+    from shapely.geometry import Polygon
+
+    x, y, _, l, w, _, yaw = (float(v) for v in box)
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = [(x + c * dx - s * dy, y + s * dx + c * dy)
+           for dx, dy in ((l / 2, w / 2), (-l / 2, w / 2), (-l / 2, -w / 2), (l / 2, -w / 2))]
+    return Polygon(pts)
+
+
+def box_iou(boxes_a, boxes_b, mode: str = "bev") -> np.ndarray:
+    """Rotated IoU (Na, Nb) float64 of LiDAR boxes (N, 7), bird's-eye view or 3D.
+
+    Exact polygon intersection with shapely (evaluation only; the fast rotated IoU of the
+    NMS lives in the model). 3D: BEV intersection area x overlap in z / union volume.
+    """
+    a = np.atleast_2d(np.asarray(boxes_a, dtype=np.float64)).reshape(-1, 7)
+    b = np.atleast_2d(np.asarray(boxes_b, dtype=np.float64)).reshape(-1, 7)
+    if mode not in ("bev", "3d"):
+        raise ValueError(f"mode must be 'bev' or '3d', got {mode!r}")
+    out = np.zeros((len(a), len(b)))
+    pa, pb = [_bev_polygon(x) for x in a], [_bev_polygon(x) for x in b]
+    for i in range(len(a)):
+        for j in range(len(b)):
+            inter = pa[i].intersection(pb[j]).area
+            if inter <= 0:
+                continue
+            if mode == "bev":
+                union = a[i, 3] * a[i, 4] + b[j, 3] * b[j, 4] - inter
+            else:
+                zo = max(0.0, min(a[i, 2] + a[i, 5] / 2, b[j, 2] + b[j, 5] / 2)
+                         - max(a[i, 2] - a[i, 5] / 2, b[j, 2] - b[j, 5] / 2))
+                inter = inter * zo
+                union = a[i, 3] * a[i, 4] * a[i, 5] + b[j, 3] * b[j, 4] * b[j, 5] - inter
+            out[i, j] = inter / union if union > 0 else 0.0
+    return out
+
+
+def average_precision_r40(tp, scores, n_gt: int) -> float:
+    """KITTI AP|R40 (percent) of detections (tp flags, scores) against n_gt objects.
+
+    Sort by descending score; precision/recall after each detection; interpolated
+    precision p(r) = max precision at recall >= r; mean of p(r) over r = 1/40 .. 40/40.
+    """
+    if n_gt == 0:
+        return float("nan")
+    tp = np.asarray(tp, dtype=np.float64)
+    if tp.size == 0:
+        return 0.0
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    ctp = np.cumsum(tp[order])
+    prec = ctp / np.arange(1, len(tp) + 1)
+    rec = ctp / n_gt
+    interp = np.maximum.accumulate(prec[::-1])[::-1]      # max precision at recall >= here
+    total = 0.0
+    for r in np.arange(1, 41) / 40.0:
+        idx = np.nonzero(rec >= r - 1e-12)[0]
+        total += interp[idx[0]] if idx.size else 0.0
+    return 100.0 * total / 40.0
+
+
+class DetectionAP:
+    """Accumulates detections over a split; ``compute()`` gives per-class AP|R40 (percent).
+
+        ap = DetectionAP(class_names=cfg.det.classes)
+        ap.add(out["boxes"][b], out["scores"][b], out["labels"][b], batch["boxes"][b], batch["box_labels"][b])
+        ap.compute()   # {"mode", "thresholds", "per_class": {"Car": AP, ...}, "map", "n_gt"}
+
+    Thresholds default to KITTI's (Car 0.7, others 0.5). A class with no ground-truth box
+    gets NaN and is left out of ``map``.
+    """
+
+    KITTI_THRESHOLDS = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+
+    def __init__(self, class_names=("Car", "Pedestrian", "Cyclist"), mode: str = "bev", thresholds=None):
+        self.class_names = tuple(class_names)
+        self.mode = mode
+        th = thresholds if thresholds is not None else [self.KITTI_THRESHOLDS.get(c, 0.5) for c in self.class_names]
+        self.thresholds = tuple(float(t) for t in (th if not np.isscalar(th) else [th] * len(self.class_names)))
+        if len(self.thresholds) != len(self.class_names):
+            raise ValueError("one IoU threshold per class expected")
+        self._tp = [[] for _ in self.class_names]
+        self._scores = [[] for _ in self.class_names]
+        self._n_gt = [0 for _ in self.class_names]
+
+    def add(self, boxes, scores, labels, gt_boxes, gt_labels) -> None:
+        """One frame: detections (n, 7), (n,), (n,) and ground truth (m, 7), (m,)."""
+        def arr(x, dt):
+            return np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, dtype=dt)
+        boxes, scores, labels = arr(boxes, np.float64).reshape(-1, 7), arr(scores, np.float64).reshape(-1), arr(labels, np.int64).reshape(-1)
+        gt_boxes, gt_labels = arr(gt_boxes, np.float64).reshape(-1, 7), arr(gt_labels, np.int64).reshape(-1)
+        if not (len(boxes) == len(scores) == len(labels)) or len(gt_boxes) != len(gt_labels):
+            raise ValueError(f"boxes {boxes.shape}, scores {scores.shape}, labels {labels.shape}, "
+                             f"gt_boxes {gt_boxes.shape}, gt_labels {gt_labels.shape} do not agree")
+        for c in range(len(self.class_names)):
+            d = np.nonzero(labels == c)[0]
+            g = np.nonzero(gt_labels == c)[0]
+            self._n_gt[c] += len(g)
+            d = d[np.argsort(-scores[d], kind="stable")]         # greedy in score order
+            iou = box_iou(boxes[d], gt_boxes[g], self.mode) if len(d) and len(g) else np.zeros((len(d), len(g)))
+            taken = np.zeros(len(g), dtype=bool)
+            for i in range(len(d)):
+                cand = np.where(taken, -1.0, iou[i]) if len(g) else np.zeros(0)
+                j = int(np.argmax(cand)) if len(g) else -1
+                hit = j >= 0 and cand[j] >= self.thresholds[c]
+                if hit:
+                    taken[j] = True
+                self._tp[c].append(1.0 if hit else 0.0)
+                self._scores[c].append(float(scores[d[i]]))
+
+    def compute(self) -> dict:
+        per = {name: average_precision_r40(self._tp[c], self._scores[c], self._n_gt[c])
+               for c, name in enumerate(self.class_names)}
+        return {"mode": self.mode, "thresholds": dict(zip(self.class_names, self.thresholds)),
+                "per_class": per, "map": _mean(list(per.values())),
+                "n_gt": dict(zip(self.class_names, self._n_gt))}
+
+
+def detection_ap(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels, **kwargs) -> dict:
+    """AP|R40 over a list of frames (lists of per-frame arrays); see ``DetectionAP``."""
+    ap = DetectionAP(**kwargs)
+    for f in zip(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels, strict=True):
+        ap.add(*f)
+    return ap.compute()
+
+
+# --------------------------------------------------------------------------- JSON
+def to_jsonable(obj):
+    """NaN -> None (JSON null), numpy scalars -> Python, recursively."""
+    if isinstance(obj, dict):
+        return {k: to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return None if math.isnan(float(obj)) else float(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def summary(metrics: dict) -> dict:
+    """The top-level keys of ``evaluate --json``: iou .. miou_bg and per_class (percent)."""
+    return {**{k: metrics[k] for k in METRIC_KEYS}, "per_class": dict(metrics["per_class"])}
+
+
+__all__ = [
+    "SSCMetrics", "confusion_matrix", "confusion_matrix_reference", "metrics_from_confusion",
+    "upsample_labels", "write_prediction_tree", "prediction_path", "evaluate_tree",
+    "check_prediction_tree", "box_iou", "average_precision_r40", "DetectionAP", "detection_ap",
+    "to_jsonable", "summary",
+]
