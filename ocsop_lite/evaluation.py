@@ -471,6 +471,18 @@ def detection_ap(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels, **kw
     return ap.compute()
 
 
+def evaluate_detections(det_pred, det_gt, classes=("Car", "Pedestrian", "Cyclist"), mode: str = "bev",
+                        thresholds=None) -> dict:
+    """AP|R40 from per-frame dicts: ``det_pred[i] = {"boxes", "scores", "labels"}``,
+    ``det_gt[i] = {"boxes", "labels"}`` (what ``inference.evaluate_model`` collects)."""
+    ap = DetectionAP(class_names=classes, mode=mode, thresholds=thresholds)
+    if len(det_pred) != len(det_gt):
+        raise ValueError(f"{len(det_pred)} frames of detections but {len(det_gt)} of ground truth")
+    for d, g in zip(det_pred, det_gt):
+        ap.add(d["boxes"], d["scores"], d["labels"], g["boxes"], g["labels"])
+    return ap.compute()
+
+
 # --------------------------------------------------------------------------- JSON
 def to_jsonable(obj):
     """NaN -> None (JSON null), numpy scalars -> Python, recursively."""
@@ -494,5 +506,6 @@ __all__ = [
     "SSCMetrics", "confusion_matrix", "confusion_matrix_reference", "metrics_from_confusion",
     "upsample_labels", "write_prediction_tree", "prediction_path", "evaluate_tree",
     "check_prediction_tree", "box_iou", "average_precision_r40", "DetectionAP", "detection_ap",
+    "evaluate_detections",
     "to_jsonable", "summary",
 ]
