@@ -276,7 +276,6 @@ def ground_truth_frames(gt_root, seq: str) -> list[str]:
 def sequence_fov_mask(gt_root, seq: str) -> np.ndarray:
     """(256, 256, 32) bool: voxels in the FoV of cam-2 for this sequence's calib.txt."""
     from .data import semantic_kitti as sk
-
     from .geometry import fov_mask
 
     calib = sk.read_calib(sk.frame_paths(gt_root, str(seq), "000000")["calib"])
@@ -287,10 +286,15 @@ def sequence_fov_mask(gt_root, seq: str) -> np.ndarray:
 
 def check_prediction_tree(pred_root, gt_root, sequences) -> list[tuple[str, str]]:
     """Every ground-truth frame must have a prediction of the right size; raise before
-    anything is scored. Returns the (seq, frame) pairs to evaluate."""
+    anything is scored (the ground truth's ``.invalid`` too). Returns the (seq, frame) pairs."""
+    from .data.semantic_kitti import frame_paths
+
     pairs, missing, wrong = [], [], []
     for seq in sequences:
         for frame in ground_truth_frames(gt_root, seq):
+            inv = frame_paths(gt_root, seq, frame)["invalid"]
+            if not inv.is_file():
+                raise DataFormatError(inv, "missing: the official evaluation needs the .invalid mask of every frame")
             p = prediction_path(pred_root, seq, frame)
             if not p.is_file():
                 missing.append(p)

@@ -295,6 +295,9 @@ def test_missing_and_wrong_sized_predictions(tmp_path):
     with pytest.raises(DataFormatError, match="calib.txt"):
         ev.evaluate_tree(pr, gt)
     assert ev.evaluate_tree(pr, gt, fov=False)["fov"] is None
+    sk.frame_paths(gt, "08", "000005")["invalid"].unlink()
+    with pytest.raises(DataFormatError, match=r"voxels/000005\.invalid: missing"):
+        ev.evaluate_tree(pr, gt, fov=False)
 
 
 # --------------------------------------------------------------------------- detection AP
