@@ -72,3 +72,27 @@ def tiny_root(tmp_path) -> Path:
                           rng.uniform(0, 1, (500, 1))], axis=1).astype(np.float32)
     sk.write_velodyne(p0["velodyne"], pts)
     return root
+
+
+@pytest.fixture
+def tiny_object_root(tmp_path) -> Path:
+    """``tmp/ko``: two KITTI-object frames (1242x375), a Cyclist each, a 2-point scan for 000000."""
+    from ocsop_lite.data import kitti_object as ko
+    from ocsop_lite.data import semantic_kitti as sk
+
+    root = tmp_path / "ko"
+    c = tiny_calib()
+    calib = {"P0": c["P0"], "P1": c["P1"], "P2": c["P2"], "P3": c["P3"], "R0_rect": np.eye(3),
+             "Tr_velo_to_cam": c["Tr"], "Tr_imu_to_velo": np.eye(4)}
+    rng = np.random.default_rng(0)
+    for fr in ("000000", "000001"):
+        p = ko.object_paths(root, fr)
+        ko.write_object_calib(p["calib"], calib)
+        sk.write_image(p["image"], rng.integers(0, 256, (375, 1242, 3), dtype=np.uint8))
+        ko.write_label_2(p["label_2"], [ko.KittiObject("Cyclist", 0, 0, 0, np.zeros(4), np.array([1.7, 0.6, 1.8]),
+                                                       np.array([2.0, 1.6, 15.0]), 0.5)])
+    sk.write_velodyne(ko.object_paths(root, "000000")["velodyne"],
+                      np.array([[10.0, 0.0, 0.0, 0.5], [20.0, 1.0, -1.0, 0.2]], np.float32))
+    ko.write_image_set(root / "ImageSets" / "train.txt", ["000000"])
+    ko.write_image_set(root / "ImageSets" / "val.txt", ["000001", "000002"])
+    return root

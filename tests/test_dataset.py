@@ -185,27 +185,8 @@ def test_dataset_errors(tiny_root):
         D.SemanticKITTIDataset(tiny_root / "nowhere", CFG)
 
 
-def _tiny_object_root(tmp_path):
-    root = tmp_path / "ko"
-    c = tiny_calib()
-    calib = {"P0": c["P0"], "P1": c["P1"], "P2": c["P2"], "P3": c["P3"], "R0_rect": np.eye(3),
-             "Tr_velo_to_cam": c["Tr"], "Tr_imu_to_velo": np.eye(4)}
-    rng = np.random.default_rng(0)
-    for fr in ("000000", "000001"):
-        p = ko.object_paths(root, fr)
-        ko.write_object_calib(p["calib"], calib)
-        sk.write_image(p["image"], rng.integers(0, 256, (375, 1242, 3), dtype=np.uint8))
-        ko.write_label_2(p["label_2"], [ko.KittiObject("Cyclist", 0, 0, 0, np.zeros(4), np.array([1.7, 0.6, 1.8]),
-                                                       np.array([2.0, 1.6, 15.0]), 0.5)])
-    sk.write_velodyne(ko.object_paths(root, "000000")["velodyne"],
-                      np.array([[10.0, 0.0, 0.0, 0.5], [20.0, 1.0, -1.0, 0.2]], np.float32))
-    ko.write_image_set(root / "ImageSets" / "train.txt", ["000000"])
-    ko.write_image_set(root / "ImageSets" / "val.txt", ["000001", "000002"])
-    return root
-
-
-def test_kitti_object_dataset(tmp_path):
-    root = _tiny_object_root(tmp_path)
+def test_kitti_object_dataset(tiny_object_root):
+    root = tiny_object_root
     ds = D.KittiObjectDataset(root, CFG, split="train")
     assert ds.frames == ["000000"] and D.KittiObjectDataset(root, CFG, split="val").frames == ["000001"]
     it = ds[0]
