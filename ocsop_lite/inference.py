@@ -33,7 +33,7 @@ def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progre
                    with_detection: bool = True) -> dict:
     """SSC metrics on the preset grid (whole volume and camera FoV) and detection AP.
 
-    Returns ``{"all": metrics, "fov": metrics, "detection": ap dict or None, "frames": n}``
+    Returns ``{"all": metrics, "fov": metrics, "n_frames": n, "detection": AP dict or None}``
     with the fields of ``evaluation.SSCMetrics.compute`` (percent).
     """
     from tqdm.auto import tqdm
@@ -41,7 +41,7 @@ def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progre
     from .evaluation import SSCMetrics
     from .training import move_batch
 
-    m_all, m_fov = SSCMetrics(), SSCMetrics()
+    metrics = SSCMetrics()
     det_pred, det_gt = [], []
     n = 0
     for batch in tqdm(iterate(dataset, collate), total=len(dataset), desc="evaluate", disable=not progress):
@@ -51,14 +51,14 @@ def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progre
         target = batch["target"].cpu().numpy()
         fov = batch["fov_mask_out"].cpu().numpy()
         for b in range(pred.shape[0]):
-            m_all.add(pred[b], target[b])
-            m_fov.add(pred[b], target[b], mask=fov[b])
+            metrics.add(pred[b], target[b], mask=fov[b])
             n += 1
             if with_detection and "boxes" in out:
                 det_pred.append({"boxes": out["boxes"][b].cpu().numpy(), "scores": out["scores"][b].cpu().numpy(),
                                  "labels": out["labels"][b].cpu().numpy()})
                 det_gt.append({"boxes": batch["boxes"][b].cpu().numpy(), "labels": batch["box_labels"][b].cpu().numpy()})
-    result = {"all": m_all.compute(), "fov": m_fov.compute(), "frames": n, "detection": None}
+    result = metrics.compute()                     # {"all": ..., "fov": ..., "n_frames": ...}
+    result["detection"] = None
     if det_pred:
         from .detection_eval import evaluate_detections
 

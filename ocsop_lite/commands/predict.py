@@ -34,7 +34,7 @@ def run(args) -> int:
     device = resolve_device(args.device)
     model, cfg, ck = model_from_checkpoint(args.checkpoint, device=device)
     seqs = args.sequences or sorted({s for s, _ in list_frames(root)})
-    ds = SemanticKITTIDataset(root, cfg, split=list(seqs), require_labels=False)
+    ds = SemanticKITTIDataset(root, cfg, split=list(seqs), require_label=False)
     if len(ds) == 0:
         raise UserError(f"--root {root}: no frames with an image in sequences {seqs}")
     n = write_prediction_tree(model, ds, collate, cfg, args.out, device=device, progress=not args.no_progress)
