@@ -80,7 +80,7 @@ def deformable_attention_reference(value: torch.Tensor, locations: torch.Tensor,
                 for k in range(K):
                     # continuous voxel index: u = -1 -> -0.5, u = +1 -> dims - 0.5
                     c = [((locations[b, q, m, k, a] + 1) * dims[a] - 1) / 2 for a in range(3)]
-                    i0 = [int(math.floor(float(ci))) for ci in c]
+                    i0 = [int(math.floor(float(ci.detach()))) for ci in c]
                     sample = value.new_zeros(Dh)
                     for dx in (0, 1):
                         for dy in (0, 1):
