@@ -98,6 +98,8 @@ class UNetConfig:
     """MonoScene-style 3D completion U-Net (paper Sec. III-A)."""
     channels: tuple[int, int, int] = (16, 32, 48)   # lifting grid, 1/2, 1/4 (= latent)
     head_dilations: tuple[int, ...] = (1, 2, 3)     # MonoScene's ASPP-like completion head
+    head_channels: int = 0           # completion-head width; 0 = channels[0] // 2 (MonoScene's rule)
+    pl_noise: float = 0.05           # setting IV: relative sigma of the synthetic "external" depth noise
 
 
 @dataclass(frozen=True)
