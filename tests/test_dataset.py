@@ -209,3 +209,60 @@ def test_real_roots(kitti_samples):
     it = kd[0]
     assert it["box_labels"].tolist() == [1] and it["has_depth"]     # the pedestrian, the scan
     assert np.allclose(it["boxes"][0, :3].numpy(), [8.74, -1.87, -0.65], atol=0.01)
+
+
+# --------------------------------------------------------------------------- first pictures of an item (viz.py)
+def test_overlay_voxels_zbuffer_loop():
+    from ocsop_lite import viz
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)
+    uv = rng.uniform(-2, 32, (200, 2))
+    labels = rng.choice(np.array([0, 1, 9, 13, 255], np.uint8), 200)
+    depth = rng.uniform(1, 50, 200)
+    out = viz.overlay_voxels(img, uv, labels, depth, radius=0)
+    ref, zbuf = img.copy(), np.full((20, 30), np.inf)
+    for (u, v), lab, d in zip(uv, labels, depth):
+        u, v = int(np.round(u)), int(np.round(v))
+        if 0 < lab < 20 and 0 <= u < 30 and 0 <= v < 20 and d < zbuf[v, u]:
+            zbuf[v, u], ref[v, u] = d, classes.COLORS_RGB[lab]
+    assert np.array_equal(out, ref)
+
+
+def test_bev_rgb_loop():
+    from ocsop_lite import viz
+
+    rng = np.random.default_rng(1)
+    vol = rng.choice(np.array([0] * 12 + [255, 1, 9, 15], np.uint8), (8, 6, 4))
+    fov = np.zeros(vol.shape, bool)
+    fov[:4, :, 1] = True
+    out = viz.bev_rgb(vol, fov)
+    for x, y in itertools.product(range(8), range(6)):
+        col = vol[x, y]
+        sem = [z for z in range(4) if 0 < col[z] < 20]
+        c = (classes.COLORS_RGB[col[max(sem)]] if sem else viz.UNKNOWN_RGB if (col == 255).any() else viz.EMPTY_RGB)
+        c = np.asarray(c, np.float64)
+        if x >= 4:
+            c = 0.7 * c + 0.3 * viz.OUTSIDE_FOV_TINT
+        assert np.array_equal(out[x, y], np.round(c).astype(np.uint8)), (x, y)
+
+
+def test_pictures_of_an_item(tiny_root, tmp_path):
+    from ocsop_lite import viz
+
+    ds = D.SemanticKITTIDataset(tiny_root, CFG, split="val")
+    it = ds[0]
+    target, fov = it["target"].numpy(), it["fov_mask_out"].numpy()
+    img = sk.read_image(sk.frame_paths(tiny_root, "08", "000000")["image"])[:370, :1220]
+    c = tiny_calib()
+    uv, _, depth, inside = geometry.vox2pix(c["Tr"], c["P2"][:3, :3], CFG.grid.dims, CFG.grid.voxel_size)
+    ax = viz.image_with_voxels(img, uv[inside], target.reshape(-1)[inside], depth[inside])
+    viz.save_figure(ax.figure, tmp_path / "img.png")
+    ax = viz.bev_labels(target, fov)
+    viz.save_figure(ax.figure, tmp_path / "bev.png")
+    shot = viz.render_voxels_3d(target, tmp_path / "3d.png", CFG.grid.voxel_size, fov_mask=fov,
+                                window_size=(320, 240))
+    assert shot.shape == (240, 320, 3) and len(np.unique(shot.reshape(-1, 3), axis=0)) > 3   # not blank
+    for name in ("img.png", "bev.png", "3d.png"):
+        assert sk.read_image(tmp_path / name).shape[2] == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["3d.png", "bev.png", "img.png", "sk"]   # no temp files
