@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from ocsop_lite import geometry
 from ocsop_lite.cli import main
