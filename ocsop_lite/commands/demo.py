@@ -1,0 +1,40 @@
+"""``python -m ocsop_lite demo``: the project's main job, with no other arguments.
+
+Generates the synthetic data set (or reuses it), trains setting I's three stages and the
+setting III baseline on an equal SSC budget, evaluates both on the validation sequence and
+writes ``OUT/report.md``, ``OUT/metrics.json`` and the figures.
+"""
+from __future__ import annotations
+
+from .common import add_config_arguments, config_from_args
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", default="demo_out", help="output folder (default demo_out/)")
+    p.add_argument("--data", default=None, help="existing make-data output to use (default OUT/data, generated)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--frames", type=int, default=None, help="synthetic training frames (default 48)")
+    p.add_argument("--val-frames", type=int, default=None, help="synthetic validation frames (default 12)")
+    p.add_argument("--no-progress", action="store_true")
+    add_config_arguments(p)
+
+
+def run(args) -> int:
+    import json
+
+    from ..errors import UserError
+    from ..experiments import DEMO_TRAIN_FRAMES, DEMO_VAL_FRAMES, demo
+    from ..training import resolve_device
+
+    cfg = config_from_args(args)
+    frames = args.frames if args.frames is not None else DEMO_TRAIN_FRAMES
+    val = args.val_frames if args.val_frames is not None else DEMO_VAL_FRAMES
+    if frames < 1 or val < 1:
+        raise UserError("--frames and --val-frames must be at least 1")
+    res = demo(args.out, cfg=cfg, device=resolve_device(args.device), seed=args.seed, progress=not args.no_progress,
+               frames=frames, val_frames=val, data_dir=args.data)
+    m = res["metrics"]
+    print(json.dumps({s: {k: m[s][k] for k in ("iou", "miou", "miou_obj", "miou_bg")} for s in m}, indent=1))
+    print(f"report: {res['report']}  ({res['timings']['total']:.0f} s)")
+    return 0
