@@ -37,11 +37,9 @@ The paper does not say, we chose (and why):
     heatmap is still flat. At most K GT cells are inserted (documented clipping);
     duplicates of a peak already in the set are not inserted twice.
   * detection_loss returns the four unweighted terms; the trainer applies cfg.loss.det_*.
-Depends on torch and math only.
+Depends on torch only.
 """
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn as nn

@@ -22,11 +22,9 @@ represented. We chose, because:
 
 Boxes: (N, 7) = [x, y, z, l, w, h, yaw], LiDAR frame (x forward, y left, z up),
 geometric centre, l along the heading, yaw counter-clockwise around +z from +x, metres
-and radians. Depends on torch only (and math), so the file can be copied alone.
+and radians. Depends on torch only, so the file can be copied alone.
 """
 from __future__ import annotations
-
-import math
 
 import torch
 
