@@ -714,14 +714,14 @@ class Layout:
 
 
 def sample_road(rng) -> Road:
-    lane_w = rng.uniform(2.9, 3.5)
-    n_lanes = int(rng.choice([2, 2, 2, 3, 4]))
+    lane_w = rng.uniform(2.75, 3.3)
+    n_lanes = int(rng.choice([2, 2, 2, 2, 3, 4]))
     kappa = 0.0 if rng.random() < 0.5 else float(rng.choice([-1, 1]) * rng.uniform(1 / 250, 1 / 70))
     d0 = -lane_w / 2 - rng.uniform(0.0, 0.6)
     d1 = -lane_w / 2 + n_lanes * lane_w + rng.uniform(0.0, 0.6)
-    park = tuple(float(rng.uniform(2.1, 2.6)) if rng.random() < 0.75 else 0.0 for _ in range(2))
+    park = tuple(float(rng.uniform(2.1, 2.5)) if rng.random() < 0.55 else 0.0 for _ in range(2))
     walk = tuple(float(rng.uniform(1.8, 4.0)) for _ in range(2))
-    verge = tuple(int(TERRAIN if rng.random() < 0.75 else OTHER_GROUND) for _ in range(2))
+    verge = tuple(int(TERRAIN if rng.random() < 0.9 else OTHER_GROUND) for _ in range(2))
     junction = float(rng.uniform(14, 45)) if rng.random() < 0.3 else None
     return Road(kappa=kappa, heading=float(rng.normal(0, 0.03)), lane_w=lane_w, d0=d0, d1=d1, park=park,
                 walk=walk, verge=verge, junction_s=junction, junction_w=float(rng.uniform(7, 11)))
@@ -741,9 +741,9 @@ def _build_side(L: Layout, side: int, s_lo=-20.0, s_hi=110.0):
 
     # street furniture on the sidewalk
     kerb = pw + 0.5
-    if ww >= 2.4 and rng.random() < 0.55:                      # tree-lined street
+    if ww >= 2.2 and rng.random() < 0.7:                      # tree-lined street
         s = rng.uniform(s_lo, s_lo + 10)
-        step = rng.uniform(7, 13)
+        step = rng.uniform(6, 11)
         while s < s_hi:
             if not road.in_junction(s, 2.0):
                 L.tree(s, dd(kerb + 0.3), scale=rng.uniform(0.8, 1.1))
@@ -764,17 +764,17 @@ def _build_side(L: Layout, side: int, s_lo=-20.0, s_hi=110.0):
     s = s_lo
     while s < s_hi:
         length = rng.uniform(10, seg_max + 8)
-        kind = rng.choice(["building", "green", "lot"], p=[0.5, 0.38, 0.12])
+        kind = rng.choice(["building", "green", "lot"], p=[0.62, 0.34, 0.04])
         sa, sb = s, s + length
         if road.junction_s is not None and sa < road.junction_s + road.junction_w / 2 + ww + 1 and \
                 sb > road.junction_s - road.junction_w / 2 - ww - 1:
             s = road.junction_s + road.junction_w / 2 + ww + 1.5
             continue
         if kind == "building":
-            yard = rng.uniform(0.0, 6.0) if rng.random() < 0.7 else 0.0
-            if yard > 1.5:                                       # front yard: fence or hedge at the line
+            yard = rng.uniform(0.0, 4.0) if rng.random() < 0.8 else 0.0
+            if yard > 1.0:                                       # front yard: fence or hedge at the line
                 fence_e = e0 + 0.25
-                if rng.random() < 0.5:
+                if rng.random() < 0.6:
                     col = _jitter(rng, [(0.45, 0.33, 0.2), (0.45, 0.46, 0.47), (0.2, 0.3, 0.22)][rng.integers(3)])
                     L.box((sa + sb) / 2, dd(fence_e), length - 3.0, rng.uniform(0.05, 0.12), rng.uniform(0.9, 1.8),
                           FENCE, col, tex=(3.0, 0.25))
@@ -786,7 +786,7 @@ def _build_side(L: Layout, side: int, s_lo=-20.0, s_hi=110.0):
                     L.bush(rng.uniform(sa + 1, sb - 1), dd(e0 + rng.uniform(1.5, yard + 0.5)),
                            rng.uniform(0.5, 1.3), rng.uniform(0.6, 1.8))
             depth = rng.uniform(7, 16)
-            height = rng.uniform(3.5, 16.0)
+            height = rng.uniform(5.0, 18.0)
             col = _jitter(rng, BUILDING_COLOURS[rng.integers(len(BUILDING_COLOURS))], 0.05)
             bl = length - rng.uniform(0.5, 3.0)
             ec = e0 + yard + 0.3 + depth / 2
@@ -797,22 +797,22 @@ def _build_side(L: Layout, side: int, s_lo=-20.0, s_hi=110.0):
                 ws = sa + (wl / 2 + 0.5 if rng.random() < 0.5 else length - wl / 2 - 0.5)
                 L.box(ws, dd(ec - depth / 2 - 1.2), wl, 2.4, height * rng.uniform(0.3, 0.6), BUILDING,
                       _jitter(rng, col, 0.04), mat=M_FACADE, tex=(1.0, 0.12), clearance=0.0, check=False)
-            if rng.random() < 0.3:                               # a side fence between plots
+            if rng.random() < 0.6:                               # a side fence between plots
                 L.box(sb - 0.3, dd(e0 + 0.3 + yard / 2), 0.08, max(yard, 0.5), rng.uniform(1.0, 1.8), FENCE,
                       _jitter(rng, (0.45, 0.33, 0.2)), yaw_off=0.0, tex=(3.0, 0.25))
         elif kind == "green":
-            if rng.random() < 0.5:
-                hw = rng.uniform(0.7, 1.5)
+            if rng.random() < 0.7:
+                hw = rng.uniform(0.8, 2.0)
                 L.box((sa + sb) / 2, dd(e0 + 0.3 + hw / 2), length - 1.0, hw, rng.uniform(0.8, 2.0), VEGETATION,
                       _jitter(rng, (0.2, 0.36, 0.14)), mat=M_FOLIAGE, tex=(3.0, 0.45))
-            elif rng.random() < 0.5:
+            else:
                 L.box((sa + sb) / 2, dd(e0 + 0.25), length - 1.0, 0.08, rng.uniform(1.0, 2.0), FENCE,
                       _jitter(rng, (0.4, 0.42, 0.4)), tex=(3.0, 0.25))
-            for _ in range(int(rng.integers(2, 7))):
-                L.tree(rng.uniform(sa, sb), dd(e0 + rng.uniform(2.0, 16.0)), scale=rng.uniform(0.8, 1.3))
-            for _ in range(int(rng.integers(2, 8))):
-                L.bush(rng.uniform(sa, sb), dd(e0 + rng.uniform(1.5, 18.0)), rng.uniform(0.6, 2.2),
-                       rng.uniform(0.8, 2.5))
+            for _ in range(int(rng.integers(4, 11))):
+                L.tree(rng.uniform(sa, sb), dd(e0 + rng.uniform(2.0, 16.0)), scale=rng.uniform(0.9, 1.4))
+            for _ in range(int(rng.integers(4, 12))):
+                L.bush(rng.uniform(sa, sb), dd(e0 + rng.uniform(1.0, 18.0)), rng.uniform(0.8, 2.6),
+                       rng.uniform(1.2, 3.0))
         else:                                                     # parking lot with cars nose-in
             lot_depth = rng.uniform(6, 12)
             lo_d, hi_d = sorted((dd(e0), dd(e0 + lot_depth)))
@@ -962,6 +962,7 @@ def _kitti_objects(scene: Scene, cam: Camera, pid: np.ndarray, sil: dict, min_vi
     return out, np.array(boxes).reshape(-1, 7), np.array(cls, dtype=np.int64)
 
 
+FOLIAGE_DEPTH_VOXELS = 5     # LiDAR beams penetrate foliage: vegetation within 1 m of an observed voxel is observed
 LIDAR_REFLECTIVITY = np.array([0, .7, .5, .5, .6, .6, .3, .35, .35, .12, .15, .25, .2, .3, .35, .3, .25, .3, .4, .9])
 
 
@@ -1007,13 +1008,12 @@ def generate_frame(seed: int, index: int, camera: Camera) -> dict:
         lr = R.lidar_rects(prims, vp)
         lt, lpid, _, _ = R.cast(vp, ldirs, prims, lr, GROUND_Z, normals=False, max_dist=R.LIDAR_MAX_RANGE)
         rng_img = np.where(np.isfinite(lt), lt, R.LIDAR_MAX_RANGE).astype(np.float32)
-        seen = R.observed_by_lidar(rng_img, vp).reshape(-1)
         hits = np.isfinite(lt)
         pts = vp + lt[hits][:, None] * ldirs[hits]
         flat = R.points_to_flat_index(pts)
-        observed |= seen
-        observed[flat] = True
-        if k == 0:
+        if k == 0:                                   # the current pose: all voxels
+            seen = R.observed_by_lidar(rng_img, vp).reshape(-1)
+            observed |= seen
             occluded = ~seen
             occluded[flat] = False
             bin_mask[flat] = True
@@ -1021,16 +1021,110 @@ def generate_frame(seed: int, index: int, camera: Camera) -> dict:
             cls = np.where(hp >= 0, prims.cls[np.maximum(hp, 0)], scene.road.ground_class(pts[:, 0], pts[:, 1]))
             inten = np.clip(LIDAR_REFLECTIVITY[cls] * (1.0 - 0.004 * lt[hits]) + rng.normal(0, 0.02, len(cls)), 0, 1)
             scan = np.c_[pts, inten].astype(np.float32)
-    # the camera is a viewpoint too: free space in front of the rendered depth, and its hits
-    M = camera.P2 @ camera.Tr
-    observed |= R.observed_by_camera(depth, M, camera.Tr).reshape(-1)
-    hit = np.isfinite(t)
-    cam_pts = origin + t[hit][:, None] * dirs[hit]
-    observed[R.points_to_flat_index(cam_pts)] = True
+            # the camera is a viewpoint too: free space in front of the rendered depth, and its hits
+            observed |= R.observed_by_camera(depth, camera.P2 @ camera.Tr, camera.Tr).reshape(-1)
+            hit = np.isfinite(t)
+            observed[R.points_to_flat_index(origin + t[hit][:, None] * dirs[hit])] = True
+        else:                                        # later poses: only what is still unobserved
+            cand = np.flatnonzero(~observed)
+            observed[cand[R.observed_by_lidar(rng_img, vp, candidates=cand)]] = True
+        observed[flat] = True
+    observed = R.penetrate_foliage(observed.reshape(labels.shape), labels == VEGETATION, FOLIAGE_DEPTH_VOXELS)
     tm["visibility"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     kitti, boxes, box_cls = _kitti_objects(scene, camera, pid, sil)
     tm["boxes"] = time.perf_counter() - t0
-    return dict(image=image, depth=depth, labels=labels, invalid=~observed.reshape(labels.shape),
-                occluded=occluded.reshape(labels.shape), bin=bin_mask.reshape(labels.shape), scan=scan,
+    return dict(image=image, depth=depth, labels=labels, invalid=~observed,
+                occluded=occluded.reshape(labels.shape) & ~observed, bin=bin_mask.reshape(labels.shape), scan=scan,
                 kitti=kitti, boxes=boxes, box_cls=box_cls, scene=scene, pid=pid, timings=tm)
+
+
+# --------------------------------------------------------------------------- data sets
+TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")   # SemanticKITTI's train split
+VAL_SEQUENCE = "08"
+VAL_INDEX_OFFSET = 10_000_000          # RNG index of val frame j: independent of the number of train frames
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    split: str               # "train" | "val"
+    sequence: str            # SemanticKITTI sequence
+    frame: str               # 6-digit id within the sequence
+    object_id: str           # 6-digit id in the KITTI-object tree
+    index: int               # RNG stream index
+
+
+def plan_frames(n_train: int, n_val: int, per_sequence: int) -> list[FrameSpec]:
+    """Train frames fill sequences 00-07, 09, 10 in order (``per_sequence`` each), val frames go to
+    sequence 08; KITTI-object ids run over train then val frames."""
+    for name, v in (("--frames", n_train), ("--val-frames", n_val), ("--frames-per-sequence", per_sequence)):
+        if not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+    if per_sequence == 0:
+        raise ValueError("--frames-per-sequence must be at least 1")
+    if n_train > per_sequence * len(TRAIN_SEQUENCES):
+        raise ValueError(f"--frames {n_train} does not fit {len(TRAIN_SEQUENCES)} train sequences of "
+                         f"--frames-per-sequence {per_sequence}; raise --frames-per-sequence")
+    if n_train + n_val == 0:
+        raise ValueError("nothing to generate: --frames and --val-frames are both 0")
+    specs = [FrameSpec("train", TRAIN_SEQUENCES[j // per_sequence], f"{j % per_sequence:06d}", f"{j:06d}", j)
+             for j in range(n_train)]
+    specs += [FrameSpec("val", VAL_SEQUENCE, f"{j:06d}", f"{n_train + j:06d}", VAL_INDEX_OFFSET + j)
+              for j in range(n_val)]
+    return specs
+
+
+def write_frame(out, spec: FrameSpec, seed: int) -> dict:
+    """Generate one frame and write it into both trees under ``out``; returns its statistics.
+
+    Every file goes through ``io_utils`` (temp + rename); the image of each tree is written
+    last, and readers list frames by their image (``list_frames``, ``list_object_frames``),
+    so an interrupted run never leaves a frame that looks complete but is not.
+    """
+    from pathlib import Path
+
+    from .. import classes
+    from . import kitti_object as ko
+    from . import semantic_kitti as sk
+
+    out = Path(out)
+    cam = camera_for_sequence(spec.sequence)
+    t0 = time.perf_counter()
+    f = generate_frame(seed, spec.index, cam)
+    t_gen = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    p = sk.frame_paths(out / "semantic_kitti", spec.sequence, spec.frame)
+    sk.write_label(p["label"], classes.to_raw(f["labels"]))
+    sk.write_bits(p["invalid"], f["invalid"])
+    sk.write_bits(p["bin"], f["bin"])
+    sk.write_bits(p["occluded"], f["occluded"])
+    sk.write_depth(p["depth"], f["depth"])
+    ko.write_label_2(p["label_2"], f["kitti"])
+    sk.write_velodyne(p["velodyne"], f["scan"])
+    sk.write_image(p["image"], f["image"])                       # last: the frame now exists
+    q = ko.object_paths(out / "kitti_object", spec.object_id)
+    ko.write_label_2(q["label_2"], f["kitti"])
+    ko.write_object_calib(q["calib"], cam.object_calib())
+    sk.write_velodyne(q["velodyne"], f["scan"])
+    sk.write_image(q["image"], f["image"])                       # last
+    t_write = time.perf_counter() - t0
+    valid = ~f["invalid"]
+    return dict(spec=spec, counts_valid=np.bincount(f["labels"][valid], minlength=20),
+                counts_all=np.bincount(f["labels"].ravel(), minlength=20),
+                objects=np.bincount(f["box_cls"], minlength=9), invalid=float(f["invalid"].mean()),
+                occluded=float(f["occluded"].mean()), t_generate=t_gen, t_write=t_write, timings=f["timings"])
+
+
+def benchmark_frame(sequence: str = "00", seed: int = 0, index: int = 0, repeat: int = 3) -> dict:
+    """Seconds to generate one full-resolution frame (scene + 1241x376 render + 256x256x32
+    voxels + invalid / occluded / bin masks + boxes), best of ``repeat`` after a warm-up."""
+    cam = camera_for_sequence(sequence)
+    generate_frame(seed, index, cam)
+    best, parts = math.inf, None
+    for r in range(repeat):
+        t0 = time.perf_counter()
+        f = generate_frame(seed, index + 1 + r, cam)
+        dt = time.perf_counter() - t0
+        if dt < best:
+            best, parts = dt, f["timings"]
+    return {"seconds": best, "parts": parts, "image_size": cam.size, "grid": FULL_DIMS}

@@ -323,27 +323,35 @@ def points_to_flat_index(points: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZ
 
 # --------------------------------------------------------------------------- visibility
 def observed_by_lidar(range_img: np.ndarray, viewpoint, dims=FULL_DIMS, size=FULL_VOXEL_SIZE,
-                      origin=VOXEL_ORIGIN, tol: float | None = None) -> np.ndarray:
-    """bool (X, Y, Z): voxel centres that the range image (64, C) from ``viewpoint`` passes
-    through: inside the beams' elevation span and no farther than the hit (+ ``tol``, half
-    the voxel's diagonal by default) of the nearest beam and column.  Rays without a return
-    have range LIDAR_MAX_RANGE."""
+                      origin=VOXEL_ORIGIN, tol: float | None = None, candidates: np.ndarray | None = None):
+    """Voxel centres that the range image (64, C) from ``viewpoint`` passes through: inside the
+    beams' elevation span and no farther than the hit (+ ``tol``, half the voxel's diagonal by
+    default) of the nearest beam and column.  Rays without a return have range
+    LIDAR_MAX_RANGE.  Returns bool (X, Y, Z), or bool (n,) for the flat ``candidates`` (n,)."""
     tol = 0.5 * math.sqrt(3) * size if tol is None else tol
     C = range_img.shape[1]
-    xs, ys, zs = _axes(dims, size, origin)
-    dx = (xs - viewpoint[0])[:, None]
-    dy = (ys - viewpoint[1])[None, :]
-    rxy = np.hypot(dx, dy).astype(np.float32)                                        # (X, Y)
-    az = np.arctan2(dy, dx)                                                          # (X, Y)
-    col = np.floor((az + math.pi) / (2 * math.pi) * C).astype(np.int64) % C         # (X, Y)
-    dz = (zs - viewpoint[2]).astype(np.float32)                                      # (Z,)
-    el = np.arctan2(dz[None, None, :], rxy[..., None])                               # (X, Y, Z)
-    row = np.rint((LIDAR_EL[0] - el) / _EL_STEP).astype(np.int64)                    # (X, Y, Z)
+    xs, ys, zs = (a.astype(np.float32) for a in _axes(dims, size, origin))
+    vx, vy, vz = (float(v) for v in viewpoint)
+    if candidates is None:
+        dx = (xs - vx)[:, None]                                                      # (X, 1)
+        dy = (ys - vy)[None, :]                                                      # (1, Y)
+        rxy = np.sqrt(dx * dx + dy * dy)[..., None]                                  # (X, Y, 1)
+        az = np.arctan2(dy, dx)[..., None]                                           # (X, Y, 1)
+        dz = (zs - vz)[None, None, :]                                                # (1, 1, Z)
+    else:
+        i, rem = np.divmod(candidates, dims[1] * dims[2])
+        j, k = np.divmod(rem, dims[2])
+        dx, dy, dz = xs[i] - vx, ys[j] - vy, zs[k] - vz                              # (n,)
+        rxy = np.sqrt(dx * dx + dy * dy)
+        az = np.arctan2(dy, dx)
+    col = ((az + math.pi) * (C / (2 * math.pi))).astype(np.int32) % C
+    el = np.arctan2(dz, rxy)                                                         # float32
+    row = np.rint((float(LIDAR_EL[0]) - el) * (1.0 / _EL_STEP)).astype(np.int32)
     valid = (row >= 0) & (row < range_img.shape[0])
-    flat = np.clip(row, 0, range_img.shape[0] - 1) * C + col[..., None]              # (X, Y, Z)
-    hit = range_img.reshape(-1)[flat]
-    r = np.sqrt(rxy[..., None] ** 2 + dz[None, None, :] ** 2)
-    return valid & (r <= hit + tol)
+    flat = np.clip(row, 0, range_img.shape[0] - 1) * C + col                         # (X, Y, Z) or (n,)
+    hit = np.take(range_img.reshape(-1), flat)
+    r = np.sqrt(rxy * rxy + dz * dz)
+    return valid & (r <= hit + np.float32(tol))
 
 
 def observed_by_camera(depth: np.ndarray, M: np.ndarray, Tr: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZE,
@@ -353,22 +361,41 @@ def observed_by_camera(depth: np.ndarray, M: np.ndarray, Tr: np.ndarray, dims=FU
     without a hit (sky, depth 0) are free space to infinity."""
     tol = 0.5 * math.sqrt(3) * size if tol is None else tol
     H, W = depth.shape
-    xs, ys, zs = _axes(dims, size, origin)
+    xs, ys, zs = (a.astype(np.float32) for a in _axes(dims, size, origin))
 
-    def lin(row):   # row . [x, y, z, 1] on the grid, separable -> (X, Y, Z)
-        return (row[0] * xs[:, None, None] + row[1] * ys[None, :, None] + row[2] * zs[None, None, :]
-                + row[3]).astype(np.float32)
+    def lin(row):   # row . [x, y, z, 1] on the grid, separable -> (X, Y, Z) float32
+        r = [float(v) for v in row]
+        return ((r[0] * xs + r[3])[:, None, None] + (r[1] * ys)[None, :, None]) + (r[2] * zs)[None, None, :]
 
     w = lin(M[2])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.rint(lin(M[0]) / w)
-        v = np.rint(lin(M[1]) / w)
-    inimg = (w > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    ui = np.where(inimg, u, 0).astype(np.int64)
-    vi = np.where(inimg, v, 0).astype(np.int64)
-    d = depth[vi, ui]
+    ok = w > 0.05
+    inv = 1.0 / np.where(ok, w, 1.0)
+    u = np.rint(lin(M[0]) * inv)
+    v = np.rint(lin(M[1]) * inv)
+    inimg = ok & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    flat = np.where(inimg, v * W + u, 0).astype(np.int32)
+    d = np.take(depth.reshape(-1), flat)
     z = lin(Tr[2])
-    return inimg & ((d == 0) | (z <= d + tol))
+    return inimg & ((d == 0) | (z <= d + np.float32(tol)))
+
+
+def penetrate_foliage(observed: np.ndarray, foliage: np.ndarray, steps: int) -> np.ndarray:
+    """Grow ``observed`` (X, Y, Z) into ``foliage`` voxels by ``steps`` 6-neighbour steps.
+
+    LiDAR beams pass between leaves, so SemanticKITTI's accumulated scans observe the inside of
+    bushes and crowns (its vegetation is volumetric, 39 % of the labelled voxels); a solid
+    primitive would only show its shell.  We chose a 1 m penetration depth (5 voxels)."""
+    obs = observed.copy()
+    for _ in range(steps):
+        g = obs.copy()
+        g[1:] |= obs[:-1]
+        g[:-1] |= obs[1:]
+        g[:, 1:] |= obs[:, :-1]
+        g[:, :-1] |= obs[:, 1:]
+        g[:, :, 1:] |= obs[:, :, :-1]
+        g[:, :, :-1] |= obs[:, :, 1:]
+        obs |= g & foliage
+    return obs
 
 
 # --------------------------------------------------------------------------- shading
