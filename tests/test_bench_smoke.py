@@ -1,0 +1,88 @@
+"""Smoke test of ``python -m ocsop_lite bench`` (issue 8): the command runs and writes the
+documented JSON keys. It asserts nothing about time. The helpers the figures rest on
+(candidate set, byte counter, peak-memory probe, Python-loop NMS) are checked on cases
+whose answer is known."""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+import pytest
+import torch
+
+from ocsop_lite import bench
+from ocsop_lite.cli import main
+from ocsop_lite.model.nms import box_iou_bev, nms_rotated
+
+
+@pytest.fixture(scope="module")
+def quick_json(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("bench") / "tmp.json"
+    assert main(["bench", "--quick", "--skip-full", "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_json_has_the_documented_keys(quick_json):
+    r = quick_json
+    for key in ("preset", "device", "forward_ms", "train_step_ms", "peak_mem_mb", "gflops", "machine", "ratios",
+                "targets", "scaling", "load_before", "load_after", "notes"):
+        assert key in r, key
+    assert r["preset"] == "lite" and r["device"] == "cpu"
+    for key in ("forward_ms", "train_step_ms"):
+        assert set(r[key]) == {"total", *bench.STAGES}, key
+        assert all(isinstance(v, float) and v > 0 for v in r[key].values()), r[key]
+    for key in ("matmul_gflops", "conv3d_gflops", "copy_gbs"):
+        assert r["machine"][key] > 0
+    assert set(r["ratios"]["to_floor"]) == {"total", *bench.STAGES}
+    for key in ("lifting_vs_scatter_reference", "deformable_attention_vs_loop_reference", "nms_vs_python_loop"):
+        assert r["ratios"]["speedup"][key] > 0
+    assert [row["scale"] for row in r["scaling"]["grid"]] == [4]
+    assert {t["name"] for t in r["targets"]} and all("met" in t for t in r["targets"])
+    # the FLOP count of the U-Net is a property of the architecture, not of the machine
+    assert r["gflops"]["count"]["unet"] > 0 and r["gflops"]["count"]["nms"] == 0
+
+
+def test_checks_inside_the_run_agree(quick_json):
+    c = quick_json["checks"]
+    assert c["lifting_nearest_vs_scatter_max_abs"] < 1e-9          # float64, exact equality by construction
+    assert c["deformable_attention_max_abs"] < 1e-4
+    assert c["nms_python_loop_same_keep"] and c["nms_kept"] == 20
+    assert quick_json["kept_boxes"] == 20
+    if "iou_vs_shapely_max_abs" in c:
+        assert c["iou_vs_shapely_max_abs"] < 1e-6
+
+
+def test_street_candidates_give_exactly_the_cars():
+    boxes, scores, cars = bench.street_candidates(20, 50, seed=0)
+    assert boxes.shape == (50, 7) and scores.shape == (50,) and cars.shape == (20, 7)
+    iou = box_iou_bev(cars.double(), cars.double())
+    assert torch.allclose(iou, torch.eye(20, dtype=torch.float64))  # the cars do not overlap
+    keep = nms_rotated(boxes.double(), scores.double(), 0.7)
+    kept = boxes[keep].double()
+    # every car survives exactly once, every duplicate is suppressed
+    match = box_iou_bev(kept, cars.double()) > 0.99
+    assert len(keep) == 20 and match.sum(0).eq(1).all()
+
+
+def test_python_loop_nms_matches_the_package():
+    boxes = bench.random_boxes(40, spread=12.0, seed=1).double()
+    scores = torch.rand(40, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    assert torch.equal(bench.nms_python_loop(boxes, scores, 0.3), nms_rotated(boxes, scores, 0.3))
+
+
+def test_byte_and_flop_counters_on_known_ops():
+    a, b = torch.randn(100, 200), torch.randn(200, 50)
+    flops, nbytes = bench.count_work(lambda: a @ b)
+    assert flops == 2 * 100 * 200 * 50
+    assert nbytes == 4 * (100 * 200 + 200 * 50 + 100 * 50)
+    x = torch.randn(1000)
+    assert bench.count_work(lambda: x.view(10, 100))[1] == 0         # views move no bytes
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc probe")
+def test_peak_memory_sees_a_64_mb_tensor():
+    r = bench.peak_mem(lambda: torch.ones(16 * 2 ** 20).sum(), torch.device("cpu"))
+    assert r["delta_mb"] >= 0.9 * 64, r
+    assert math.isfinite(r["peak_mb"]) and r["peak_mb"] >= r["delta_mb"]
