@@ -1074,12 +1074,14 @@ def plan_frames(n_train: int, n_val: int, per_sequence: int) -> list[FrameSpec]:
     return specs
 
 
-def write_frame(out, spec: FrameSpec, seed: int) -> dict:
+def write_frame(out, spec: FrameSpec, seed: int, frame: dict | None = None) -> dict:
     """Generate one frame and write it into both trees under ``out``; returns its statistics.
 
     Every file goes through ``io_utils`` (temp + rename); the image of each tree is written
     last, and readers list frames by their image (``list_frames``, ``list_object_frames``),
-    so an interrupted run never leaves a frame that looks complete but is not.
+    so an interrupted run never leaves a frame that looks complete but is not.  ``frame``: the
+    output of ``generate_frame(seed, spec.index, camera_for_sequence(spec.sequence))`` if the
+    caller has it already.
     """
     from pathlib import Path
 
@@ -1090,7 +1092,7 @@ def write_frame(out, spec: FrameSpec, seed: int) -> dict:
     out = Path(out)
     cam = camera_for_sequence(spec.sequence)
     t0 = time.perf_counter()
-    f = generate_frame(seed, spec.index, cam)
+    f = generate_frame(seed, spec.index, cam) if frame is None else frame
     t_gen = time.perf_counter() - t0
     t0 = time.perf_counter()
     p = sk.frame_paths(out / "semantic_kitti", spec.sequence, spec.frame)
