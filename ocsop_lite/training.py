@@ -105,24 +105,31 @@ def configure_stage(model: torch.nn.Module, stage: int) -> list[torch.nn.Paramet
 
 
 def stage_loss(model, out: dict, batch: dict, cfg: Config, stage: int) -> dict[str, torch.Tensor]:
-    """The named loss terms of one stage (weights from cfg.loss); 'total' is their sum."""
+    """The named, weighted loss terms of one stage (weights from cfg.loss); 'total' is their sum.
+
+    Stages 1 and 3: the SSC terms (CE, sem_scal, geo_scal) and the depth term.
+    Stage 2: the detection terms (L_obj, L_reg, L_cls and the heatmap term) and the depth
+    term, which keeps the depth decoder supervised while the backbone trains with the head.
+    """
     from . import losses
 
-    core = model.module if hasattr(model, "module") else model
     terms: dict[str, torch.Tensor] = {}
     if stage in (1, 3):
         terms.update(losses.ssc_losses(out, batch, cfg))
-    elif "depth_logits" in out and cfg.loss.depth > 0:
-        # stage 2 keeps the backbone's depth decoder honest while the head trains
-        terms.update({k: v for k, v in losses.ssc_losses(out, batch, cfg, ssc=False).items()})
     if stage == 2:
         from .model.detector import detection_loss
 
-        terms.update(detection_loss(out["det"], batch["boxes"], batch["box_labels"],
-                                    **core.detection_loss_kwargs()))
-    total = sum(terms.values())
-    terms = {k: v for k, v in terms.items()}
-    terms["total"] = total
+        if cfg.loss.depth and "depth_logits" in out and bool(torch.as_tensor(batch.get("has_depth", False)).any()):
+            e = cfg.edd
+            terms["depth"] = cfg.loss.depth * losses.depth_loss(out["depth_logits"], batch["depth"], d_min=e.depth_min,
+                                                                 d_max=e.depth_max, spacing=e.depth_spacing)
+        det = detection_loss(out["det"], batch["boxes"], batch["box_labels"], grid_origin=cfg.grid.origin,
+                             cell_size=cfg.grid.lift_voxel_size, pos_radius=cfg.det.pos_radius,
+                             neg_radius=cfg.det.neg_radius, reg_weights=cfg.loss.reg_weights,
+                             heatmap_min_sigma=cfg.det.heatmap_min_sigma)
+        for k, v in det.items():                 # det_obj, det_reg, det_cls, det_heatmap
+            terms[k] = getattr(cfg.loss, k) * v
+    terms["total"] = sum(terms.values())
     return terms
 
 
@@ -298,7 +305,7 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
             if cfg.train.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
             opt.step()
-            rec = {"step": step, **{k: round(float(v), 5) for k, v in terms.items()}}
+            rec = {"step": step, **{k: round(float(v.detach()), 5) for k, v in terms.items()}}
             history.append(rec)
             if on_step:
                 on_step(rec)
