@@ -613,24 +613,27 @@ class Layout:
         cz = max(rng.uniform(2.4, 4.0) * scale + 0.4 * crz, 2.2 + crz)
         trunk_h = cz
         tpoly = _rect_poly(x, y, 2 * tr, 2 * tr, 0.0)
-        cpoly = _rect_poly(x, y, 2 * cr, 2 * cr, 0.0)
-        if not self.free(tpoly, GROUND_Z, GROUND_Z + trunk_h, 0.15) or not self.free(cpoly, GROUND_Z + cz - crz,
-                                                                                     GROUND_Z + cz + crz, 0.0):
+        if not self.free(tpoly, GROUND_Z, GROUND_Z + trunk_h, 0.15):
             return False
         bark = _jitter(rng, (0.33, 0.24, 0.16), 0.05)
         leaf = _jitter(rng, (0.20, 0.36, 0.14), 0.07)
-        self.P.add(CYLINDER, (x, y, GROUND_Z + trunk_h / 2), (tr, tr, trunk_h / 2), TRUNK, bark,
-                   tex=(4.0, 0.25, rng.uniform(0, 100)))
-        self.P.add(ELLIPSOID, (x, y, GROUND_Z + cz), (cr, cr * rng.uniform(0.85, 1.1), crz), VEGETATION, leaf,
-                   yaw=rng.uniform(0, math.pi), mat=M_FOLIAGE, tex=(2.5, 0.45, rng.uniform(0, 100)))
+        lobes = [((x, y, cz), (cr, cr * rng.uniform(0.85, 1.1), crz))]
         for _ in range(rng.integers(0, 3)):            # extra lobes make the crown irregular
             off = rng.normal(0, 0.45 * cr, 3)
             r2 = cr * rng.uniform(0.5, 0.8)
-            zc = max(cz + off[2] * 0.5, 2.0 + r2)
-            self.P.add(ELLIPSOID, (x + off[0], y + off[1], GROUND_Z + zc), (r2, r2, r2 * 0.9), VEGETATION,
-                       _jitter(rng, leaf, 0.03), mat=M_FOLIAGE, tex=(2.5, 0.45, rng.uniform(0, 100)))
+            lobes.append(((x + off[0], y + off[1], max(cz + off[2] * 0.5, 2.0 + r2)), (r2, r2, r2 * 0.9)))
+        lo = np.min([np.subtract(c, h) for c, h in lobes], axis=0)
+        hi = np.max([np.add(c, h) for c, h in lobes], axis=0)
+        cpoly = _rect_poly((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[0] - lo[0], hi[1] - lo[1], 0.0)
+        if not self.free(cpoly, GROUND_Z + lo[2], GROUND_Z + hi[2], 0.0):
+            return False
+        self.P.add(CYLINDER, (x, y, GROUND_Z + trunk_h / 2), (tr, tr, trunk_h / 2), TRUNK, bark,
+                   tex=(4.0, 0.25, rng.uniform(0, 100)))
+        for k, (c, h) in enumerate(lobes):
+            self.P.add(ELLIPSOID, (c[0], c[1], GROUND_Z + c[2]), h, VEGETATION, _jitter(rng, leaf, 0.03 * (k > 0)),
+                       yaw=0.0, mat=M_FOLIAGE, tex=(2.5, 0.45, rng.uniform(0, 100)))
         self.claim(tpoly, GROUND_Z, GROUND_Z + trunk_h)
-        self.claim(cpoly, GROUND_Z + cz - crz, GROUND_Z + cz + crz)
+        self.claim(cpoly, GROUND_Z + lo[2], GROUND_Z + hi[2])
         return True
 
     def bush(self, s, d, r, h) -> bool:
@@ -663,12 +666,12 @@ class Layout:
         rng = self.rng
         x, y, yaw = self.at(s, d)
         h = rng.uniform(2.2, 3.0)
-        poly = _rect_poly(x, y, 0.7, 0.7, yaw)
-        if not self.free(poly, GROUND_Z, GROUND_Z + h + 0.5, 0.3):
+        size = rng.uniform(0.28, 0.4)
+        poly = _rect_poly(x, y, 2 * size + 0.1, 2 * size + 0.1, yaw)
+        if not self.free(poly, GROUND_Z, GROUND_Z + h + 2 * size, 0.3):
             return False
         self.P.add(CYLINDER, (x, y, GROUND_Z + h / 2), (0.04, 0.04, h / 2), POLE, (0.55, 0.56, 0.58))
         col = [(0.75, 0.1, 0.1), (0.1, 0.25, 0.65), (0.9, 0.9, 0.9), (0.9, 0.75, 0.1)][rng.integers(4)]
-        size = rng.uniform(0.28, 0.4)
         # the plate faces oncoming traffic: its thin axis along the road tangent
         if rng.random() < 0.5:
             self.P.add(BOX, (x, y, GROUND_Z + h + size * 0.6), (0.025, size, size), SIGN, col, yaw=yaw)

@@ -276,10 +276,25 @@ def inside_unit(kind: int, q: np.ndarray, grow: np.ndarray) -> np.ndarray:
 
 
 def voxel_grow(prims, n: int, size=FULL_VOXEL_SIZE) -> np.ndarray:
-    """Growth (3,) of primitive n in local unit coordinates: the voxel's half extent along
-    each local axis (support of the axis-aligned voxel cube), divided by the half extent."""
+    """Growth (3,) of primitive n, in its local unit coordinates, such that a voxel whose centre
+    lies in the grown shape overlaps the shape (and, up to corner cases, vice versa).
+
+    Box faces: the voxel cube's support along each local axis, 0.5 size |R_k|_1 (exact for the
+    face planes).  Cylinder sides: the voxel's half diagonal across the axis (0.5 size sqrt 2
+    for a vertical axis, 0.5 size sqrt 3 otherwise); its caps: the cube's support along the
+    axis.  Ellipsoids: the voxel's half diagonal 0.5 size sqrt 3 on every semi-axis.  Growth in
+    metres is divided by the half extents."""
     R = prims.R[n]
-    return 0.5 * size * np.abs(R).sum(axis=0) / prims.half[n]
+    h = 0.5 * size
+    kind = int(prims.kind[n])
+    if kind == 0:
+        g = h * np.abs(R).sum(axis=0)
+    elif kind == 1:
+        radial = h * (math.sqrt(2.0) if abs(R[2, 2]) > 0.999 else math.sqrt(3.0))
+        g = np.array([radial, radial, h * np.abs(R[:, 2]).sum()])
+    else:
+        g = np.full(3, h * math.sqrt(3.0))
+    return g / prims.half[n]
 
 
 def voxelise(prims, road, dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORIGIN, ground_z=None):

@@ -1,0 +1,413 @@
+"""The synthetic street world (issue 3): determinism, formats, box/voxel/image consistency,
+visibility masks, class frequencies, bad input, interrupted writes, and every vectorised
+routine of the renderer against a slow reference."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ocsop_lite import classes, geometry
+from ocsop_lite.cli import main as cli_main
+from ocsop_lite.config import FULL_DIMS, get_config
+from ocsop_lite.data import kitti_object as ko
+from ocsop_lite.data import semantic_kitti as sk
+from ocsop_lite.data import synthetic as S
+from ocsop_lite.data import synthetic_render as R
+
+SEED = 3
+ALLOWED = {"Car": {S.CAR}, "Pedestrian": {S.PERSON}, "Cyclist": {S.BICYCLIST, S.MOTORCYCLIST},
+           "Truck": {S.TRUCK}, "Tram": {S.OTHER_VEHICLE}, "Misc": {S.BICYCLE, S.MOTORCYCLE}}
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    """One train frame (seq 00 camera) and one val frame (seq 08), in memory and on disk."""
+    out = tmp_path_factory.mktemp("synthetic")
+    specs = S.plan_frames(1, 1, 1)
+    mem = []
+    for spec in specs:
+        f = S.generate_frame(SEED, spec.index, S.camera_for_sequence(spec.sequence))
+        S.write_frame(out, spec, SEED, frame=f)
+        sk.write_calib(sk.sequence_dir(out / "semantic_kitti", spec.sequence) / "calib.txt",
+                       S.camera_for_sequence(spec.sequence).calib_txt())
+        mem.append((spec, f))
+    ko.write_image_set(out / "kitti_object/ImageSets/train.txt", ["000000"])
+    ko.write_image_set(out / "kitti_object/ImageSets/val.txt", ["000001"])
+    return out, mem
+
+
+def _files(root: Path):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+# --------------------------------------------------------------------------- determinism, formats
+def test_same_seed_same_bytes(frames, tmp_path):
+    out, mem = frames
+    spec = mem[0][0]
+    S.write_frame(tmp_path, spec, SEED)
+    a, b = _files(tmp_path), {k: v for k, v in _files(out).items() if k in _files(tmp_path)}
+    assert set(a) == set(b) and len(a) >= 11
+    for k in a:
+        assert a[k] == b[k], f"{k} differs between two runs with the same seed"
+    other = S.generate_scene(S.frame_rng(SEED + 1, spec.index))
+    assert len(other.prims) != len(mem[0][1]["scene"].prims) or not np.allclose(
+        other.prims.centre[:5], mem[0][1]["scene"].prims.centre[:5])
+
+
+def test_files_pass_the_readers(frames):
+    out, mem = frames
+    root = out / "semantic_kitti"
+    assert sk.list_frames(root) == [("00", "000000"), ("08", "000000")]
+    for spec, f in mem:
+        p = sk.frame_paths(root, spec.sequence, spec.frame)
+        np.testing.assert_array_equal(classes.to_learning(sk.read_label(p["label"])), f["labels"])
+        for k in ("invalid", "bin", "occluded"):
+            np.testing.assert_array_equal(sk.read_bits(p[k]), f[k])
+        img = sk.read_image(p["image"])
+        cam = S.camera_for_sequence(spec.sequence)
+        assert img.shape == (cam.size[1], cam.size[0], 3)
+        np.testing.assert_array_equal(img, f["image"])
+        np.testing.assert_allclose(sk.read_depth(p["depth"]), f["depth"], atol=1 / 512 + 1e-6)
+        np.testing.assert_array_equal(sk.read_velodyne(p["velodyne"]), f["scan"])
+        calib = sk.read_calib(sk.sequence_dir(root, spec.sequence) / "calib.txt")
+        np.testing.assert_array_equal(calib["P2"], cam.P2)
+        np.testing.assert_array_equal(calib["Tr"], cam.Tr)
+        assert ko.read_label_2(p["label_2"]) == f["kitti"]
+        q = ko.object_paths(out / "kitti_object", spec.object_id)
+        oc = ko.read_object_calib(q["calib"])
+        np.testing.assert_array_equal(ko.velo_to_rect(oc), cam.Tr)
+        assert ko.read_label_2(q["label_2"]) == f["kitti"]
+    assert ko.list_object_frames(out / "kitti_object", "train") == ["000000"]
+    assert ko.list_object_frames(out / "kitti_object", "val") == ["000001"]
+
+
+def test_foundation_dataset_reads_data_samples():
+    from ocsop_lite.data.dataset import KittiObjectDataset, SemanticKITTIDataset
+
+    root = Path(__file__).resolve().parents[1] / "data_samples"
+    cfg = get_config("lite")
+    for split in ("train", "val"):
+        item = SemanticKITTIDataset(root / "semantic_kitti", cfg, split=split)[0]
+        assert tuple(item["target"].shape) == cfg.grid.dims
+        assert bool(item["has_depth"]) and item["boxes"].shape[1] == 7
+        t = item["target"]
+        assert ((t > 0) & (t < 255)).any() and (t == 255).any()
+    assert len(KittiObjectDataset(root / "kitti_object", cfg, split="train")) == 1
+
+
+# --------------------------------------------------------------------------- boxes
+def test_box_corners_project_onto_their_2d_bbox(frames):
+    out, mem = frames
+    n = 0
+    for spec, f in mem:
+        q = ko.object_paths(out / "kitti_object", spec.object_id)
+        calib = ko.read_object_calib(q["calib"])
+        W, H = S.camera_for_sequence(spec.sequence).size
+        T = ko.velo_to_rect(calib)
+        for o in ko.read_label_2(q["label_2"]):
+            box = geometry.camera_box_to_lidar(o.location[None], o.dims_hwl[None], np.array([o.rotation_y]), T)
+            c = geometry.transform_points(T, geometry.box_corners(box)[0])           # (8, 3) rect frame
+            hom = np.c_[c, np.ones(8)] @ calib["P2"].T
+            uv = hom[:, :2] / hom[:, 2:]
+            bb = np.r_[np.clip(uv.min(0), 0, (W - 1, H - 1)), np.clip(uv.max(0), 0, (W - 1, H - 1))]
+            np.testing.assert_allclose(o.bbox, bb, atol=0.006)
+            raw = np.r_[uv.min(0), uv.max(0)]
+            area = (raw[2] - raw[0]) * (raw[3] - raw[1])
+            assert abs(o.truncated - (1 - (bb[2] - bb[0]) * (bb[3] - bb[1]) / area)) < 0.006
+            assert o.occluded in (0, 1, 2) and o.type in ALLOWED
+            n += 1
+    assert n >= 3
+
+
+def test_voxels_inside_each_box_have_its_class(frames):
+    out, mem = frames
+    centres = geometry.voxel_centres()                                   # (X, Y, Z, 3)
+    checked = 0
+    for spec, f in mem:
+        p = sk.frame_paths(out / "semantic_kitti", spec.sequence, spec.frame)
+        T = sk.read_calib(sk.sequence_dir(out / "semantic_kitti", spec.sequence) / "calib.txt")["Tr"]
+        labels = classes.to_learning(sk.read_label(p["label"]))
+        for o in ko.read_label_2(p["label_2"]):
+            box = geometry.camera_box_to_lidar(o.location[None], o.dims_hwl[None], np.array([o.rotation_y]), T)[0]
+            r = box[3:6].max()
+            lo, _ = geometry.points_to_voxel_index((box[:3] - r)[None])
+            hi, _ = geometry.points_to_voxel_index((box[:3] + r)[None])
+            lo, hi = np.clip(lo[0], 0, FULL_DIMS), np.clip(hi[0] + 1, 0, FULL_DIMS)
+            sub_c = centres[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].reshape(-1, 3)
+            sub_l = labels[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].reshape(-1)
+            inside = geometry.points_in_boxes(sub_c, box[None])[0]
+            lab = sub_l[inside]
+            lab = lab[lab > 0]
+            assert set(lab.tolist()) <= ALLOWED[o.type], (o.type, np.unique(lab))
+            if inside.sum() > 10:
+                assert len(lab) > 0, f"{o.type} box holds no voxel of its class"
+                checked += 1
+    assert checked >= 3
+
+
+def test_box_is_tight_around_object_primitives(frames):
+    scene = frames[1][1][1]["scene"]
+    pr = scene.prims
+    lo, hi = pr.aabb()
+    for ob in scene.objects[:10]:
+        mine = np.flatnonzero(pr.inst == ob.inst)
+        pts = []
+        for n in mine:                          # sample the surfaces of the object's primitives
+            rng = np.random.default_rng(n)
+            q = rng.normal(size=(200, 3))
+            q /= np.abs(q).max(axis=1, keepdims=True) if pr.kind[n] == S.BOX else np.linalg.norm(q, axis=1, keepdims=True)
+            pts.append(pr.centre[n] + (q * pr.half[n] * 0.999) @ pr.R[n].T)
+        pts = np.concatenate(pts)
+        inside = geometry.points_in_boxes(pts, (ob.box + np.r_[0, 0, 0, 1e-6, 1e-6, 1e-6, 0])[None])[0]
+        assert inside.all(), S.KITTI_TYPE[ob.cls]
+
+
+# --------------------------------------------------------------------------- image, voxels, masks
+def _camera_hits(f, cam):
+    origin, dirs, z0 = R.camera_rays(cam.P2, cam.Tr, *cam.size)
+    d = f["depth"]
+    hit = d > 0
+    pts = origin + (d[hit] - z0)[:, None].astype(np.float64) * dirs[hit]
+    return pts, hit
+
+
+def test_unknown_mask_never_covers_a_voxel_seen_by_the_camera(frames):
+    for spec, f in frames[1]:
+        cam = S.camera_for_sequence(spec.sequence)
+        pts, _ = _camera_hits(f, cam)
+        flat = R.points_to_flat_index(pts)
+        assert len(flat) > 10000
+        assert not f["invalid"].reshape(-1)[flat].any()
+        # free space half-way to the surface: observed, except where the voxel centre leaves the
+        # image at its border or crosses a depth edge (< 3 %)
+        origin, dirs, z0 = R.camera_rays(cam.P2, cam.Tr, *cam.size)
+        hit = f["depth"] > 0
+        mid = R.points_to_flat_index(origin + 0.5 * (f["depth"][hit] - z0)[:, None] * dirs[hit])
+        assert f["invalid"].reshape(-1)[mid].mean() < 0.03
+        # what is invalid is mostly behind surfaces or out of view, and the masks are consistent
+        assert 0.05 < f["invalid"].mean() < 0.6
+        assert not (f["bin"] & f["invalid"]).any()
+
+
+def test_image_shows_what_the_voxels_hold(frames):
+    for spec, f in frames[1]:
+        cam = S.camera_for_sequence(spec.sequence)
+        scene = f["scene"]
+        pts, hit = _camera_hits(f, cam)
+        pid = f["pid"][hit]
+        pix_cls = np.where(pid >= 0, scene.prims.cls[np.maximum(pid, 0)],
+                           scene.road.ground_class(pts[:, 0], pts[:, 1]))
+        idx, inside = geometry.points_to_voxel_index(pts)
+        vox = f["labels"][tuple(idx[inside].T)]
+        assert (vox > 0).mean() > 0.99                     # the surface seen lies in an occupied voxel
+        assert (vox == pix_cls[inside]).mean() > 0.93      # of the same class (boundaries differ)
+
+
+def test_class_frequencies_within_bounds(frames):
+    cv = sum(np.bincount(f["labels"][~f["invalid"]], minlength=20) for _, f in frames[1]).astype(float)
+    pct = 100 * cv / cv[1:].sum()
+    bounds = {S.ROAD: (5, 40), S.SIDEWALK: (2, 25), S.BUILDING: (0.5, 35), S.VEGETATION: (10, 65),
+              S.TERRAIN: (1, 35), S.CAR: (1, 15), S.POLE: (0.02, 2), S.TRUNK: (0.05, 3)}
+    for c, (lo, hi) in bounds.items():
+        assert lo <= pct[c] <= hi, f"{classes.CLASS_NAMES[c]}: {pct[c]:.2f} % outside [{lo}, {hi}]"
+    assert 2 <= pct[1:9].sum() <= 25                       # foreground share
+    n_obj = sum(len(f["kitti"]) for _, f in frames[1])
+    assert n_obj >= 6                                       # several objects in view per frame
+
+
+# --------------------------------------------------------------------------- bad input, interruption
+def test_bad_arguments_give_clear_errors(tmp_path, capsys):
+    assert cli_main(["make-data", "--out", str(tmp_path / "x"), "--frames", "-1", "--quiet"]) == 2
+    assert "--frames must be a non-negative integer" in capsys.readouterr().err
+    assert cli_main(["make-data", "--out", str(tmp_path / "x"), "--frames", "0", "--val-frames", "0"]) == 2
+    assert cli_main(["make-data", "--out", str(tmp_path / "x"), "--frames", "30",
+                     "--frames-per-sequence", "2", "--quiet"]) == 2
+    assert "raise --frames-per-sequence" in capsys.readouterr().err
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert cli_main(["make-data", "--out", str(blocker / "sub"), "--frames", "1", "--quiet"]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    with pytest.raises(ValueError):
+        S.frame_rng(-1, 0)
+    with pytest.raises(ValueError):
+        S.camera_for_sequence("42")
+
+
+def test_interrupted_frame_is_not_listed(frames, tmp_path, monkeypatch):
+    spec, f = frames[1][0]
+
+    def boom(path, rgb):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sk, "write_image", boom)
+    with pytest.raises(KeyboardInterrupt):
+        S.write_frame(tmp_path, spec, SEED, frame=f)
+    root = tmp_path / "semantic_kitti"
+    assert sk.frame_paths(root, spec.sequence, spec.frame)["label"].exists()     # earlier files are there,
+    assert sk.list_frames(root) == []                                             # but the frame is absent
+    assert not list(tmp_path.rglob("*.tmp"))                                      # and no temp file is left
+
+
+def test_plan_frames_split_by_sequence():
+    specs = S.plan_frames(5, 2, 2)
+    assert [(s.sequence, s.frame) for s in specs] == [("00", "000000"), ("00", "000001"), ("01", "000000"),
+                                                      ("01", "000001"), ("02", "000000"), ("08", "000000"),
+                                                      ("08", "000001")]
+    assert [s.object_id for s in specs] == [f"{i:06d}" for i in range(7)]
+    assert set(s.sequence for s in specs if s.split == "train") <= set(sk.SPLITS["train"])
+    assert S.plan_frames(9, 1, 3)[-1].index == S.plan_frames(1, 1, 3)[-1].index     # val independent of N
+
+
+# --------------------------------------------------------------------------- renderer vs references
+def _random_prims(rng, n=12):
+    P = S.PrimList()
+    for _ in range(n):
+        R3 = S.rot_z(rng.uniform(-3, 3)) @ S.rot_y(rng.uniform(-1, 1)) @ S.rot_x(rng.uniform(-1, 1))
+        P.add(int(rng.integers(3)), (rng.uniform(5, 30), rng.uniform(-10, 10), rng.uniform(-1.5, 2)),
+              rng.uniform(0.1, 2.0, 3), int(rng.integers(1, 20)), (0.5, 0.5, 0.5), R=R3,
+              inst=int(rng.integers(-1, 3)))
+    return P.finish()
+
+
+def test_intersect_matches_ray_march():
+    rng = np.random.default_rng(0)
+    for kind in (S.BOX, S.CYLINDER, S.ELLIPSOID):
+        O = np.array([rng.uniform(-4, -2), rng.uniform(-1.5, 1.5), rng.uniform(-2.5, 2.5)])
+        D = rng.normal(size=(300, 3))
+        D[:, 0] = np.abs(D[:, 0]) + 0.3
+        t, _ = R.intersect(kind, O, D)
+        ts = np.linspace(0, 12, 24001)                                      # step 5e-4
+        for k in range(len(D)):
+            q = O + ts[:, None] * D[k]
+            ins = R.inside_unit(kind, q, np.zeros(3))
+            if ins.any():
+                assert abs(t[k] - ts[np.argmax(ins)]) < 1e-3, (kind, k)
+            else:
+                assert not np.isfinite(t[k]) or np.isclose(np.abs(O + t[k] * D[k]).max(), 1.0, atol=1e-2)
+
+
+def test_culled_cast_equals_brute_force():
+    rng = np.random.default_rng(1)
+    prims = _random_prims(rng, 25)
+    cam = S.CAMERAS["08"]
+    P2 = cam.P2.copy()
+    P2[:2] *= 0.25                                                           # a 306 x 92 image, same geometry
+    W, H = 306, 92
+    origin, dirs, _ = R.camera_rays(P2, cam.Tr, W, H)
+    culled = [[tuple(r)] for r in R.camera_rects(prims, P2, cam.Tr, W, H)]
+    full = [[(0, H, 0, W)]] * len(prims)
+    a = R.cast(origin, dirs, prims, culled, S.GROUND_Z)
+    b = R.cast(origin, dirs, prims, full, S.GROUND_Z)
+    # float32 products of differently sized batches may differ in the last bits
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-4)
+    assert (a[1] == b[1]).mean() > 0.999
+    assert (a[1] >= 0).sum() > 500
+    ldirs = R.lidar_rays(256)
+    vp = np.array([10.0, 1.0, 0.0])
+    la = R.cast(vp, ldirs, prims, R.lidar_rects(prims, vp, 256), S.GROUND_Z, normals=False)
+    lb = R.cast(vp, ldirs, prims, [[(0, 64, 0, 256)]] * len(prims), S.GROUND_Z, normals=False)
+    assert (la[1] == lb[1]).mean() > 0.999
+    np.testing.assert_allclose(la[0], lb[0], rtol=1e-4)
+    assert (la[1] >= 0).sum() > 50
+
+
+def test_voxelise_matches_per_voxel_loop():
+    rng = np.random.default_rng(2)
+    prims = _random_prims(rng, 15)
+    road = S.sample_road(rng)
+    lab = R.voxelise(prims, road)
+    xs, ys, zs = (geometry.voxel_centres()[..., i] for i in range(3))
+    order = list(np.flatnonzero(prims.inst < 0)) + list(np.flatnonzero(prims.inst >= 0))
+    occ = np.argwhere(lab[:, :, 1:] > 0)[:300] + (0, 0, 1)
+    sample = np.concatenate([occ, np.c_[rng.integers(0, 256, (1500, 2)), rng.integers(0, 32, 1500)]])
+    for i, j, k in sample:
+        p = np.array([xs[i, j, k], ys[i, j, k], zs[i, j, k]])
+        want = int(road.ground_class(p[0], p[1])) if k == 0 else 0
+        if k > 0:
+            for n in order:
+                q = prims.A[n] @ (p - prims.centre[n])
+                if R.inside_unit(int(prims.kind[n]), q, R.voxel_grow(prims, n)):
+                    want = int(prims.cls[n])
+        assert lab[i, j, k] == want, (i, j, k)
+
+
+def test_visibility_matches_per_voxel_loop():
+    rng = np.random.default_rng(3)
+    C = 128
+    rimg = rng.uniform(2, 60, (64, C)).astype(np.float32)
+    vp = (12.0, -2.0, 0.0)
+    full = R.observed_by_lidar(rimg, vp)
+    cand = rng.integers(0, full.size, 3000)
+    np.testing.assert_array_equal(R.observed_by_lidar(rimg, vp, candidates=cand), full.reshape(-1)[cand])
+    cen = geometry.voxel_centres().reshape(-1, 3)
+    tol = 0.5 * math.sqrt(3) * 0.2
+    for n in cand[:600]:
+        d = cen[n] - vp
+        el, az = math.atan2(d[2], math.hypot(d[0], d[1])), math.atan2(d[1], d[0])
+        row = round((R.LIDAR_EL[0] - el) / (R.LIDAR_EL[0] - R.LIDAR_EL[1]))
+        col = int((az + math.pi) / (2 * math.pi) * C) % C
+        ok = 0 <= row < 64 and np.linalg.norm(d) <= rimg[row, col] + tol
+        if abs((R.LIDAR_EL[0] - el) / (R.LIDAR_EL[0] - R.LIDAR_EL[1]) % 1 - 0.5) > 1e-3:   # not on a beam boundary
+            assert full.reshape(-1)[n] == ok, n
+    cam = S.CAMERAS["00"]
+    W, H = cam.size
+    depth = rng.uniform(0, 40, (H, W)).astype(np.float32)
+    depth[depth < 5] = 0
+    obs = R.observed_by_camera(depth, cam.P2 @ cam.Tr, cam.Tr).reshape(-1)
+    M = cam.P2 @ cam.Tr
+    for n in rng.integers(0, obs.size, 1500):
+        h = M @ np.r_[cen[n], 1.0]
+        z = (cam.Tr @ np.r_[cen[n], 1.0])[2]
+        ok = False
+        if h[2] > 0.05:
+            u, v = round(h[0] / h[2]), round(h[1] / h[2])
+            if 0 <= u < W and 0 <= v < H:
+                ok = depth[v, u] == 0 or z <= depth[v, u] + tol
+        assert obs[n] == ok, n
+
+
+def test_foliage_penetration_matches_bfs():
+    rng = np.random.default_rng(4)
+    obs = rng.random((9, 8, 7)) < 0.03
+    fol = rng.random((9, 8, 7)) < 0.6
+    got = R.penetrate_foliage(obs, fol, 3)
+    want = obs.copy()
+    frontier = {tuple(v) for v in np.argwhere(obs)}
+    for _ in range(3):
+        nxt = set()
+        for v in frontier:
+            for a in range(3):
+                for s in (-1, 1):
+                    w = list(v)
+                    w[a] += s
+                    w = tuple(w)
+                    if all(0 <= w[i] < obs.shape[i] for i in range(3)) and fol[w] and not want[w]:
+                        want[w] = True
+                        nxt.add(w)
+        frontier = nxt
+    np.testing.assert_array_equal(got, want)
+
+
+def test_road_coordinates_round_trip():
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        road = S.sample_road(rng)
+        s, d = rng.uniform(-20, 80, 100), rng.uniform(-20, 20, 100)
+        xy = road.point(s, d)
+        s2, d2 = road.to_sd(xy[:, 0], xy[:, 1])
+        np.testing.assert_allclose(s2, s, atol=1e-6)
+        np.testing.assert_allclose(d2, d, atol=1e-6)
+
+
+def test_camera_rays_follow_the_full_p2():
+    cam = S.CAMERAS["03"]
+    origin, dirs, z0 = R.camera_rays(cam.P2, cam.Tr, *cam.size)
+    for (v, u), s in (((10, 20), 7.0), ((300, 1100), 30.0)):
+        p = origin + s * dirs[v, u].astype(np.float64)
+        h = cam.P2 @ (cam.Tr @ np.r_[p, 1.0])
+        np.testing.assert_allclose(h[:2] / h[2], (u, v), atol=1e-3)
+        np.testing.assert_allclose((cam.Tr @ np.r_[p, 1.0])[2], z0 + s, atol=1e-4)
+    assert np.linalg.norm(origin - np.linalg.inv(cam.Tr)[:3, 3]) > 0.05       # cam-2 is not at the Tr origin
