@@ -56,6 +56,7 @@ We chose (the issue leaves it open):
 from __future__ import annotations
 
 import contextlib
+import copy
 import ctypes
 import gc
 import math
@@ -138,7 +139,9 @@ class _ByteCounter(TorchDispatchMode):
 
 def count_work(fn) -> tuple[int, int]:
     """(FLOPs as counted by FlopCounterMode, bytes in + out of every aten op) of one call."""
-    with FlopCounterMode(display=False) as fc, _ByteCounter() as bc:
+    with FlopCounterMode(display=False) as fc:            # two passes: nesting the modes is 4x slower
+        fn()
+    with _ByteCounter() as bc:
         fn()
     return int(fc.get_total_flops()), int(bc.bytes)
 
@@ -588,18 +591,17 @@ def references(p: Pipeline, quick: bool, reps: int, notes: list) -> tuple[dict, 
     return speed, times, checks
 
 
-def box_scaling(sizes, reps: int, notes: list) -> dict:
-    """Rotated IoU (N x N) and NMS (N candidates) against N; street density and a dense pile."""
+def box_scaling(sizes, reps: int, notes: list, dev: torch.device) -> dict:
+    """Rotated IoU (N x N) and NMS (N candidates) against N, on ``dev``; street density and a dense pile."""
     from .model.nms import box_iou_bev, nms_rotated
 
-    dev = torch.device("cpu")
     rows = []
     for n in sizes:
         for layout, spread in (("street", 51.2), ("dense", 3.0)):
             if layout == "dense" and n > 300:
                 continue                                      # every pair clipped: seconds, not informative
-            bx = random_boxes(n, spread=spread, seed=n)
-            sc = torch.rand(n, generator=torch.Generator().manual_seed(n))
+            bx = random_boxes(n, spread=spread, seed=n).to(dev)
+            sc = torch.rand(n, generator=torch.Generator().manual_seed(n)).to(dev)
             r = max(1, reps if n <= 200 else reps // 2)
             try:
                 iou = box_iou_bev(bx, bx)
@@ -615,28 +617,31 @@ def box_scaling(sizes, reps: int, notes: list) -> dict:
 
 # --------------------------------------------------------------------------- synthetic frame
 def synthetic_frame(notes: list) -> float | None:
-    """Time one full-resolution synthetic frame when ``data.synthetic.generate_frame`` exists."""
+    """Median ms of one full-resolution synthetic frame (sequence 08 camera, frames 1 and 2 after a warm-up),
+    when ``data.synthetic.generate_frame`` exists."""
     try:
         from .data import synthetic
     except Exception as e:                                    # the module is being written
         notes.append(f"synthetic frame skipped: ocsop_lite.data.synthetic does not import ({type(e).__name__}: {e})")
         return None
     fn = getattr(synthetic, "generate_frame", None)
-    if fn is None:
-        notes.append("synthetic frame skipped: ocsop_lite.data.synthetic has no generate_frame yet")
+    cam = getattr(synthetic, "camera_for_sequence", None)
+    if fn is None or cam is None:
+        notes.append("synthetic frame skipped: ocsop_lite.data.synthetic has no generate_frame / camera_for_sequence yet")
         return None
-    for kwargs in ({"seed": 0, "frame": 0}, {"sequence": "08", "frame": 0, "seed": 0}, {}):
-        try:
+    try:
+        camera = cam("08")
+        fn(0, 0, camera)                                      # warm (imports, caches)
+        ts = []
+        for index in (1, 2):
             t0 = time.perf_counter()
-            fn(**kwargs)
-            return (time.perf_counter() - t0) * 1e3
-        except TypeError:
-            continue
-        except Exception as e:
-            notes.append(f"synthetic frame skipped: generate_frame failed ({type(e).__name__}: {e})")
-            return None
-    notes.append("synthetic frame skipped: could not call generate_frame with (seed, frame) or no arguments")
-    return None
+            fn(0, index, camera)                              # generate_frame(seed, index, camera)
+            ts.append((time.perf_counter() - t0) * 1e3)
+        return statistics.median(ts)
+    except Exception as e:                                    # noqa: BLE001  the generator is another issue's
+        notes.append(f"synthetic frame skipped: generate_frame(0, i, camera_for_sequence('08')) failed "
+                     f"({type(e).__name__}: {str(e)[:120]})")
+        return None
 
 
 # --------------------------------------------------------------------------- the run
@@ -647,8 +652,11 @@ def _profile_top(fn, device, n: int = 12) -> list:
     with profile(activities=acts) as prof:
         fn()
         _sync(device)
-    key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
-    rows = sorted(prof.key_averages(), key=lambda e: getattr(e, key, 0), reverse=True)[:n]
+    events = prof.key_averages()
+    key = "self_cpu_time_total"
+    if device.type == "cuda":                                 # renamed in torch 2.4
+        key = "self_device_time_total" if events and hasattr(events[0], "self_device_time_total") else "self_cuda_time_total"
+    rows = sorted(events, key=lambda e: getattr(e, key, 0), reverse=True)[:n]
     return [{"op": r.key, "self_ms": getattr(r, key, 0) / 1e3, "calls": r.count} for r in rows]
 
 
@@ -767,7 +775,11 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
     try:
         from .model.ocsop import build_model
 
-        m1 = build_model(cfg, "I").to(dev).eval()
+        try:
+            m1 = build_model(cfg, "I")
+        except ValueError:                                     # the object branch passed in explicitly
+            m1 = build_model(cfg, "I", detector=copy.deepcopy(p.det_mod), fusion=copy.deepcopy(p.fusion_mod))
+        m1 = m1.to(dev).eval()
         with torch.no_grad():
             res["model_forward_ms"] = time_ms(lambda: m1(p.batch, stage=3), device=dev, reps=reps)["median"]
         del m1
@@ -809,7 +821,7 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
         gc.collect()
     res["scaling"] = {"grid": grid_rows}
     sizes = (20, 50, 100) if quick else (20, 50, 100, 200, 500, 1000)
-    res["scaling"].update(box_scaling(sizes, reps, notes))
+    res["scaling"].update(box_scaling(sizes, reps, notes, dev))
 
     res["full"] = None
     if skip_full:
@@ -835,6 +847,8 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
     res["synthetic_frame_ms"] = None if quick else synthetic_frame(notes)
     if quick:
         notes.append("synthetic frame skipped (--quick)")
+        notes.append("--quick is a smoke run (cold single calls, small ceilings and references): "
+                     "its figures and target verdicts are not benchmarks")
 
     res["peak_mem_mb"] = {"forward": {k: v["delta_mb"] for k, v in mem_fwd.items()},
                           "train_stage": {k: v["delta_mb"] for k, v in mem_train.items()},
