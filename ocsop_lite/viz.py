@@ -40,7 +40,8 @@ def shade_outside_fov(rgb: np.ndarray, outside: np.ndarray) -> np.ndarray:
 def _plt():
     import matplotlib
 
-    if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
+    # keep a notebook's inline backend: matplotlib >= 3.9 names it "inline", older ones by module path
+    if matplotlib.get_backend().lower() not in ("agg", "inline", "module://matplotlib_inline.backend_inline"):
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
