@@ -14,7 +14,7 @@ def _edd(cfg, **kw):
                depth_bins=e.depth_bins, lift_scales=e.lift_scales, **kw)
 
 
-@pytest.mark.parametrize("preset", ["lite"])     # full: tests/test_model.py::test_full_preset_builds_and_runs_on_cpu
+@pytest.mark.parametrize("preset", ["lite"])     # full: tests/test_unet3d.py::test_full_preset_builds_and_runs_on_cpu
 def test_shapes(preset):
     torch.manual_seed(0)
     cfg = get_config(preset)

@@ -1,6 +1,6 @@
-"""The model so far (settings III and IV): output keys and shapes at both presets, gradient
+"""The model so far (settings III and IV): output keys and shapes (lite; the full preset is
+in tests/test_unet3d.py, where its cost is), gradient
 paths, bad input, setting IV's depth source, and a tiny seeded over-fit on one frame."""
-import os
 import time
 
 import pytest
@@ -72,35 +72,6 @@ def test_settings_with_object_branch_need_it(lite):
             build_model(lite, s)
     with pytest.raises(ValueError, match="setting"):
         build_model(lite, "V")
-
-
-def test_full_preset_builds_and_runs_on_cpu():
-    """The paper's grid: 370 x 1220 input, lifting 128 x 128 x 16, latent 32 x 32 x 4, output
-    256 x 256 x 32. Every module runs at full size; the completion head (7 dilated 3x3x3
-    convs at 256 x 256 x 32, ~27 s of one core, 2.2 GB peak; see README benchmarks) runs on
-    a 32 x 32 x 32 window of its real input unless OCSOP_FULL_FORWARD=1, where the test
-    runs ``model(batch)`` end to end."""
-    cfg = get_config("full")
-    torch.manual_seed(0)
-    model = build_model(cfg, "III").eval()
-    batch = fake_batch(cfg)
-    with torch.no_grad():
-        if os.environ.get("OCSOP_FULL_FORWARD") == "1":
-            out = model(batch, stage=1)
-            f3d, depth_logits, latent, logits = out["f3d"], out["depth_logits"], out["latent"], out["ssc_logits"]
-            assert logits.shape == (1, 20, 256, 256, 32)
-        else:
-            f3d, depth_logits = model.lift(batch)
-            latent, (l1, l2) = model.unet.encode(f3d)
-            u = model.unet
-            x = u.up_l1_full(u.up_l2_l1(u.up_l3_l2(latent) + l2) + l1)     # the head's real input
-            assert x.shape == (1, 32, 256, 256, 32)
-            logits = u.head(x[:, :, :32, :32])
-            assert logits.shape == (1, 20, 32, 32, 32)
-    assert f3d.shape == (1, 64, 128, 128, 16)
-    assert latent.shape == (1, 256, 32, 32, 4)
-    assert [tuple(d.shape[1:]) for d in depth_logits] == [(64, 370, 1220), (64, 185, 610), (64, 93, 305), (64, 47, 153)]
-    assert torch.isfinite(logits).all() and (f3d != 0).any()
 
 
 # --------------------------------------------------------------------------- bad input

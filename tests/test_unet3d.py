@@ -1,9 +1,13 @@
 """3D U-Net: shapes (latent at 1/4 of the lifting grid), encode/decode == forward, the
-latent is live (a fusion step that changes it changes the output), Bottleneck3D strides."""
+latent is live (a fusion step that changes it changes the output), Bottleneck3D strides; the full preset end to end (its cost is the U-Net head)."""
+import os
+
 import pytest
 import torch
 
 from ocsop_lite.config import get_config
+from ocsop_lite.model.ocsop import build_model
+from ocsop_lite.model.testing import fake_batch
 from ocsop_lite.model.unet3d import Bottleneck3D, SegmentationHead, UNet3D
 
 
@@ -56,3 +60,32 @@ def test_segmentation_head_receptive_field_uses_dilations():
 def test_bad_up_factor():
     with pytest.raises(ValueError, match="up_factor"):
         UNet3D(up_factor=4)
+
+
+def test_full_preset_builds_and_runs_on_cpu():
+    """The paper's grid: 370 x 1220 input, lifting 128 x 128 x 16, latent 32 x 32 x 4, output
+    256 x 256 x 32. Every module runs at full size; the completion head (7 dilated 3x3x3
+    convs at 256 x 256 x 32, ~27 s of one core, 2.2 GB peak; see README benchmarks) runs on
+    a 32 x 32 x 32 window of its real input unless OCSOP_FULL_FORWARD=1, where the test
+    runs ``model(batch)`` end to end."""
+    cfg = get_config("full")
+    torch.manual_seed(0)
+    model = build_model(cfg, "III").eval()
+    batch = fake_batch(cfg)
+    with torch.no_grad():
+        if os.environ.get("OCSOP_FULL_FORWARD") == "1":
+            out = model(batch, stage=1)
+            f3d, depth_logits, latent, logits = out["f3d"], out["depth_logits"], out["latent"], out["ssc_logits"]
+            assert logits.shape == (1, 20, 256, 256, 32)
+        else:
+            f3d, depth_logits = model.lift(batch)
+            latent, (l1, l2) = model.unet.encode(f3d)
+            u = model.unet
+            x = u.up_l1_full(u.up_l2_l1(u.up_l3_l2(latent) + l2) + l1)     # the head's real input
+            assert x.shape == (1, 32, 256, 256, 32)
+            logits = u.head(x[:, :, :32, :32])
+            assert logits.shape == (1, 20, 32, 32, 32)
+    assert f3d.shape == (1, 64, 128, 128, 16)
+    assert latent.shape == (1, 256, 32, 32, 4)
+    assert [tuple(d.shape[1:]) for d in depth_logits] == [(64, 370, 1220), (64, 185, 610), (64, 93, 305), (64, 47, 153)]
+    assert torch.isfinite(logits).all() and (f3d != 0).any()

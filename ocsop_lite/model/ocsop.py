@@ -138,7 +138,9 @@ class OCSOP(nn.Module):
         latent, skips = self.unet.encode(f3d)                 # (B, c2, X'/4, Y'/4, Z'/4)
         out["latent"] = latent
         if self.fusion is not None and stage == 3 and "det" in out:
-            latent, extras = self.fusion(latent, out["det"])  # box tokens -> latent (Sec. III-C); returns (latent, dict)
+            # Sec. III-C. Placeholder call convention for the wiring step: ``fusion(latent, det) ->
+            # (latent_fused, extras)``, extras holding boxes / scores / labels after decode + NMS.
+            latent, extras = self.fusion(latent, out["det"])
             out.update(extras)
             out["latent_fused"] = latent
         out["ssc_logits"] = self.unet.decode(latent, skips)   # (B, 20, X, Y, Z)
