@@ -190,6 +190,9 @@ def test_unknown_mask_never_covers_a_voxel_seen_by_the_camera(frames):
         # what is invalid is mostly behind surfaces or out of view, and the masks are consistent
         assert 0.05 < f["invalid"].mean() < 0.6
         assert not (f["bin"] & f["invalid"]).any()
+        # .occluded: behind the first surface from the current pose (never a voxel the scan hit)
+        assert not (f["occluded"] & f["bin"]).any()
+        assert 0.1 < f["occluded"].mean() < 0.9 and (f["occluded"] != f["invalid"]).any()
 
 
 def test_image_shows_what_the_voxels_hold(frames):

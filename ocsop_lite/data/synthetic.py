@@ -767,7 +767,7 @@ def _build_side(L: Layout, side: int, s_lo=-20.0, s_hi=110.0):
     s = s_lo
     while s < s_hi:
         length = rng.uniform(10, seg_max + 8)
-        kind = rng.choice(["building", "green", "lot"], p=[0.62, 0.34, 0.04])
+        kind = rng.choice(["building", "green", "lot"], p=[0.7, 0.26, 0.04])
         sa, sb = s, s + length
         if road.junction_s is not None and sa < road.junction_s + road.junction_w / 2 + ww + 1 and \
                 sb > road.junction_s - road.junction_w / 2 - ww - 1:
@@ -789,7 +789,7 @@ def _build_side(L: Layout, side: int, s_lo=-20.0, s_hi=110.0):
                     L.bush(rng.uniform(sa + 1, sb - 1), dd(e0 + rng.uniform(1.5, yard + 0.5)),
                            rng.uniform(0.5, 1.3), rng.uniform(0.6, 1.8))
             depth = rng.uniform(7, 16)
-            height = rng.uniform(5.0, 18.0)
+            height = rng.uniform(6.0, 20.0)
             col = _jitter(rng, BUILDING_COLOURS[rng.integers(len(BUILDING_COLOURS))], 0.05)
             bl = length - rng.uniform(0.5, 3.0)
             ec = e0 + yard + 0.3 + depth / 2
@@ -813,7 +813,7 @@ def _build_side(L: Layout, side: int, s_lo=-20.0, s_hi=110.0):
                       _jitter(rng, (0.4, 0.42, 0.4)), tex=(3.0, 0.25))
             for _ in range(int(rng.integers(4, 11))):
                 L.tree(rng.uniform(sa, sb), dd(e0 + rng.uniform(2.0, 16.0)), scale=rng.uniform(0.9, 1.4))
-            for _ in range(int(rng.integers(4, 12))):
+            for _ in range(int(rng.integers(3, 9))):
                 L.bush(rng.uniform(sa, sb), dd(e0 + rng.uniform(1.0, 18.0)), rng.uniform(0.8, 2.6),
                        rng.uniform(1.2, 3.0))
         else:                                                     # parking lot with cars nose-in
@@ -965,7 +965,7 @@ def _kitti_objects(scene: Scene, cam: Camera, pid: np.ndarray, sil: dict, min_vi
     return out, np.array(boxes).reshape(-1, 7), np.array(cls, dtype=np.int64)
 
 
-FOLIAGE_DEPTH_VOXELS = 5     # LiDAR beams penetrate foliage: vegetation within 1 m of an observed voxel is observed
+FOLIAGE_DEPTH_VOXELS = 3     # LiDAR beams penetrate foliage: vegetation within 0.6 m of an observed voxel is observed
 LIDAR_REFLECTIVITY = np.array([0, .7, .5, .5, .6, .6, .3, .35, .35, .12, .15, .25, .2, .3, .35, .3, .25, .3, .4, .9])
 
 
@@ -1015,9 +1015,9 @@ def generate_frame(seed: int, index: int, camera: Camera) -> dict:
         pts = vp + lt[hits][:, None] * ldirs[hits]
         flat = R.points_to_flat_index(pts)
         if k == 0:                                   # the current pose: all voxels
-            seen = R.observed_by_lidar(rng_img, vp).reshape(-1)
-            observed |= seen
-            occluded = ~seen
+            seen, behind = R.observed_by_lidar(rng_img, vp, return_behind=True)
+            observed |= seen.reshape(-1)
+            occluded = behind.reshape(-1)            # behind the first surface seen from the current pose
             occluded[flat] = False
             bin_mask[flat] = True
             hp = lpid[hits]
@@ -1038,7 +1038,7 @@ def generate_frame(seed: int, index: int, camera: Camera) -> dict:
     kitti, boxes, box_cls = _kitti_objects(scene, camera, pid, sil)
     tm["boxes"] = time.perf_counter() - t0
     return dict(image=image, depth=depth, labels=labels, invalid=~observed,
-                occluded=occluded.reshape(labels.shape) & ~observed, bin=bin_mask.reshape(labels.shape), scan=scan,
+                occluded=occluded.reshape(labels.shape), bin=bin_mask.reshape(labels.shape), scan=scan,
                 kitti=kitti, boxes=boxes, box_cls=box_cls, scene=scene, pid=pid, timings=tm)
 
 

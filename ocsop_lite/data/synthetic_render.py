@@ -338,11 +338,13 @@ def points_to_flat_index(points: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZ
 
 # --------------------------------------------------------------------------- visibility
 def observed_by_lidar(range_img: np.ndarray, viewpoint, dims=FULL_DIMS, size=FULL_VOXEL_SIZE,
-                      origin=VOXEL_ORIGIN, tol: float | None = None, candidates: np.ndarray | None = None):
+                      origin=VOXEL_ORIGIN, tol: float | None = None, candidates: np.ndarray | None = None,
+                      return_behind: bool = False):
     """Voxel centres that the range image (64, C) from ``viewpoint`` passes through: inside the
     beams' elevation span and no farther than the hit (+ ``tol``, half the voxel's diagonal by
     default) of the nearest beam and column.  Rays without a return have range
-    LIDAR_MAX_RANGE.  Returns bool (X, Y, Z), or bool (n,) for the flat ``candidates`` (n,)."""
+    LIDAR_MAX_RANGE.  Returns bool (X, Y, Z), or bool (n,) for the flat ``candidates`` (n,);
+    with ``return_behind`` also the voxels inside the beams' span but behind the hit (occluded)."""
     tol = 0.5 * math.sqrt(3) * size if tol is None else tol
     C = range_img.shape[1]
     xs, ys, zs = (a.astype(np.float32) for a in _axes(dims, size, origin))
@@ -366,7 +368,10 @@ def observed_by_lidar(range_img: np.ndarray, viewpoint, dims=FULL_DIMS, size=FUL
     flat = np.clip(row, 0, range_img.shape[0] - 1) * C + col                         # (X, Y, Z) or (n,)
     hit = np.take(range_img.reshape(-1), flat)
     r = np.sqrt(rxy * rxy + dz * dz)
-    return valid & (r <= hit + np.float32(tol))
+    front = r <= hit + np.float32(tol)
+    if return_behind:
+        return valid & front, valid & ~front
+    return valid & front
 
 
 def observed_by_camera(depth: np.ndarray, M: np.ndarray, Tr: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZE,
@@ -399,7 +404,7 @@ def penetrate_foliage(observed: np.ndarray, foliage: np.ndarray, steps: int) -> 
 
     LiDAR beams pass between leaves, so SemanticKITTI's accumulated scans observe the inside of
     bushes and crowns (its vegetation is volumetric, 39 % of the labelled voxels); a solid
-    primitive would only show its shell.  We chose a 1 m penetration depth (5 voxels)."""
+    primitive would only show its shell.  We chose a 0.6 m penetration depth (3 voxels)."""
     obs = observed.copy()
     for _ in range(steps):
         g = obs.copy()
