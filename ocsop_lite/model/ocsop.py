@@ -9,8 +9,11 @@ III no detection branch, IV no dual decoder: the U-Net is fed a pseudo-LiDAR occ
 volume built from an external depth map (``batch["ext_depth"]`` (B, H, W) when the batch
 has it, else the rendered ``batch["depth"]`` with seeded noise, see
 ``lifting.noisy_depth``), through a small 3D stem (two 3x3x3 conv + BN + ReLU) to the
-U-Net's input width. I and II need the object branch (``detector``, ``fusion``), which
-``build_model`` wires once those modules exist.
+U-Net's input width. I and II add the object branch: ``BEVDetector`` on F3D
+(Sec. III-B), then at stage 3 the decoded boxes pass the paper's objectness threshold
+(0.2) and rotated NMS (IoU 0.7), at most ``det.max_boxes`` per sample, and are fused into
+the U-Net latent by ``BoxFusion`` (I, deformable cross-attention, Sec. III-C) or
+``ConcatBoxFusion`` (II).
 
 Forward (``stage``): 1 = backbone + U-Net, 2 = backbone + detection head (no U-Net),
 3 = everything. The trainer freezes; the model only decides what runs.
@@ -26,8 +29,11 @@ import torch
 import torch.nn as nn
 
 from ..config import Config
+from .detector import BEVDetector
 from .edd import EDD
+from .fusion import BoxFusion, ConcatBoxFusion
 from .lifting import lift_features, noisy_depth, pseudo_lidar_occupancy
+from .nms import batched_select
 from .unet3d import UNet3D
 
 SETTINGS = ("I", "II", "III", "IV")
@@ -60,7 +66,8 @@ class OCSOP(nn.Module):
                  detector: nn.Module | None = None, fusion: nn.Module | None = None,
                  lift_dims=(64, 64, 8), lift_voxel_size: float = 0.8, origin=(0.0, -25.6, -2.0),
                  out_dims=(64, 64, 8), crop_wh=(1220, 370), input_hw=(92, 305), d_min: float = 2.0,
-                 d_max: float = 60.0, depth_spacing: str = "lid", pl_noise: float = 0.05, setting: str = "III"):
+                 d_max: float = 60.0, depth_spacing: str = "lid", pl_noise: float = 0.05, setting: str = "III",
+                 obj_threshold: float = 0.2, nms_iou: float = 0.7, max_boxes: int = 20):
         super().__init__()
         if (edd is None) == (pl_stem is None):
             raise ValueError("give exactly one of edd (settings I-III) and pl_stem (setting IV)")
@@ -70,6 +77,7 @@ class OCSOP(nn.Module):
         self.crop_wh, self.input_hw = tuple(crop_wh), tuple(input_hw)
         self.d_min, self.d_max, self.depth_spacing = d_min, d_max, depth_spacing
         self.pl_noise, self.setting = pl_noise, setting
+        self.obj_threshold, self.nms_iou, self.max_boxes = obj_threshold, nms_iou, max_boxes
 
     # ------------------------------------------------------------------ input checks
     def check_batch(self, batch: dict) -> int:
@@ -132,19 +140,51 @@ class OCSOP(nn.Module):
         if depth_logits is not None:
             out["depth_logits"] = depth_logits
         if self.detector is not None and stage in (2, 3):
-            out["det"] = self.detector(f3d)                  # object branch on F3D (Sec. III-B)
+            # object branch on F3D (Sec. III-B); while training stage 2 the ground-truth centre
+            # cells join the top-K candidates so the MLPs see positives from the first step
+            gt = batch.get("boxes") if (self.training and stage == 2) else None
+            out["det"] = self.detector(f3d, gt_boxes=gt)
         if stage == 2:
             return out
         latent, skips = self.unet.encode(f3d)                 # (B, c2, X'/4, Y'/4, Z'/4)
         out["latent"] = latent
         if self.fusion is not None and stage == 3 and "det" in out:
-            # Sec. III-C. Placeholder call convention for the wiring step: ``fusion(latent, det) ->
-            # (latent_fused, extras)``, extras holding boxes / scores / labels after decode + NMS.
-            latent, extras = self.fusion(latent, out["det"])
-            out.update(extras)
-            out["latent_fused"] = latent
+            boxes, scores, labels, vectors = self.select_boxes(out["det"])
+            latent = self.fusion(latent, boxes, vectors)      # box tokens -> latent (Sec. III-C)
+            out.update(boxes=boxes, scores=scores, labels=labels, latent_fused=latent)
         out["ssc_logits"] = self.unet.decode(latent, skips)   # (B, 20, X, Y, Z)
         return out
+
+
+    def select_boxes(self, det: dict):
+        """Decode the candidates, keep objectness > threshold, rotated NMS, at most max_boxes.
+
+        Returns four lists of B tensors: boxes (n_b, 7) LiDAR metres/radians, scores (n_b,),
+        labels (n_b,) detection-class index, vectors (n_b, 8 + C + 1) the paper's box vector b.
+        """
+        dec = self.detector.decode(det)                       # (B, K, ...) batched, no gradient
+        boxes, scores, keep = batched_select(list(dec["boxes"]), list(dec["scores"]), self.obj_threshold,
+                                             self.nms_iou, self.max_boxes)
+        labels = [dec["labels"][b][k] for b, k in enumerate(keep)]
+        vectors = [dec["vectors"][b][k] for b, k in enumerate(keep)]
+        return boxes, scores, labels, vectors
+
+
+def build_object_branch(cfg: Config, setting: str) -> tuple[nn.Module, nn.Module]:
+    """(detector, fusion) of setting I (deformable) or II (concatenation) from the config."""
+    g, d, f = cfg.grid, cfg.det, cfg.fusion
+    detector = BEVDetector(in_channels=cfg.edd.feat_channels if setting != "IV" else cfg.unet.channels[0],
+                           num_classes=len(d.classes), bev_channels=d.bev_channels, bev_layers=d.bev_layers,
+                           mlp_hidden=d.mlp_hidden, top_k=d.top_k, grid_origin=g.origin, cell_size=g.lift_voxel_size,
+                           z_range=(g.origin[2], g.origin[2] + g.lift_dims[2] * g.lift_voxel_size))
+    box_dim = 8 + len(d.classes) + 1                          # b = [p (3), s (3), sin, cos, c (C), o]
+    common = dict(latent_channels=cfg.unet.channels[-1], box_dim=box_dim, dim=f.dim, grid_origin=g.origin,
+                  latent_voxel_size=g.lift_voxel_size * 4, footprint_margin=f.footprint_margin)
+    if setting == "I":
+        fusion = BoxFusion(heads=f.heads, points=f.points, offset_scale=f.offset_scale, **common)
+    else:
+        fusion = ConcatBoxFusion(**common)
+    return detector, fusion
 
 
 def build_model(cfg: Config, setting: str = "III", *, detector: nn.Module | None = None,
@@ -154,9 +194,10 @@ def build_model(cfg: Config, setting: str = "III", *, detector: nn.Module | None
     backbone (strides 2, 4, 8, 16, channels cfg.edd.enc_channels), never a default."""
     if setting not in SETTINGS:
         raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
-    if setting in ("I", "II") and (detector is None or fusion is None):
-        raise ValueError(f"setting {setting} needs the object branch: pass detector= and fusion= "
-                         "(model/detector.py, model/fusion.py)")
+    if setting in ("I", "II") and (detector is None) != (fusion is None):
+        raise ValueError(f"setting {setting}: pass both detector= and fusion=, or neither (built from cfg)")
+    if setting in ("I", "II") and detector is None:
+        detector, fusion = build_object_branch(cfg, setting)
     if setting in ("III", "IV") and (detector is not None or fusion is not None):
         raise ValueError(f"setting {setting} has no detection branch; do not pass detector/fusion")
     e, u, g = cfg.edd, cfg.unet, cfg.grid
@@ -174,4 +215,5 @@ def build_model(cfg: Config, setting: str = "III", *, detector: nn.Module | None
     return OCSOP(unet=unet, edd=edd, pl_stem=pl_stem, detector=detector, fusion=fusion, lift_dims=g.lift_dims,
                  lift_voxel_size=g.lift_voxel_size, origin=g.origin, out_dims=g.dims,
                  crop_wh=(cfg.image.crop_w, cfg.image.crop_h), input_hw=cfg.image.input_hw, d_min=e.depth_min,
-                 d_max=e.depth_max, depth_spacing=e.depth_spacing, pl_noise=u.pl_noise, setting=setting)
+                 d_max=e.depth_max, depth_spacing=e.depth_spacing, pl_noise=u.pl_noise, setting=setting,
+                 obj_threshold=cfg.det.obj_threshold, nms_iou=cfg.det.nms_iou, max_boxes=cfg.det.max_boxes)
