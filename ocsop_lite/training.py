@@ -297,7 +297,7 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
                 terms = stage_loss(model, out, batch, cfg, stage)
             loss = terms["total"]
             if not torch.isfinite(loss):
-                bad = {k: float(v) for k, v in terms.items()}
+                bad = {k: float(v.detach()) for k, v in terms.items()}
                 raise TrainingError(f"stage {stage}: non-finite loss at step {step} ({bad}); "
                                     f"the last good checkpoint is {last if last.exists() else 'none'}")
             opt.zero_grad(set_to_none=True)

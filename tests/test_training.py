@@ -1,0 +1,225 @@
+"""Three-stage training: smoke per stage, what is frozen when, resume == uninterrupted,
+DDP (gloo, 2 processes), NaN stop, bad checkpoints, config mismatch, the train/predict CLI."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from ocsop_lite.config import get_config
+from ocsop_lite.data.dataset import SemanticKITTIDataset, collate
+from ocsop_lite.model.ocsop import build_model
+from ocsop_lite.training import (TrainingError, configure_stage, load_checkpoint, load_into, model_from_checkpoint,
+                                 train, train_stage)
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLES = REPO / "data_samples"
+
+
+def lite(steps=(2, 2, 2), **train_kw):
+    cfg = get_config("lite")
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=steps, **train_kw))
+
+
+@pytest.fixture(scope="module")
+def ssc_train():
+    return SemanticKITTIDataset(SAMPLES / "semantic_kitti", get_config("lite"), split="train", cache=True)
+
+
+def params_of(module):
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def same(a: dict, b: dict, prefix: str) -> bool:
+    keys = [k for k in a if k.startswith(prefix)]
+    assert keys, prefix
+    return all(torch.equal(a[k], b[k]) for k in keys)
+
+
+def test_three_stages_freeze_what_the_paper_says(tmp_path, ssc_train):
+    torch.set_num_threads(1)
+    cfg = lite()
+    res = train(cfg, setting="I", ssc_dataset=ssc_train, det_dataset=ssc_train, collate=collate,
+                out_dir=tmp_path, progress=False)
+    for s in (1, 2, 3):
+        assert (tmp_path / f"stage{s}.pt").exists()
+        assert res[s].steps == 2 and len(res[s].history) == 2
+        assert all(torch.isfinite(torch.tensor(h["total"])) for h in res[s].history)
+    assert "det_obj" in res[2].history[0] and "ce" not in res[2].history[0]
+    assert "ce" in res[3].history[0] and "det_obj" not in res[3].history[0]
+    ck = {s: load_checkpoint(tmp_path / f"stage{s}.pt")["model"] for s in (1, 2, 3)}
+    # stage 2 runs no U-Net: its weights stay as stage 1 left them; the backbone moves
+    assert same(ck[1], ck[2], "unet.")
+    assert not same(ck[1], ck[2], "edd.")
+    # stage 3 freezes the detection head (weights and BN/GN statistics) and trains the rest
+    assert same(ck[2], ck[3], "detector.")
+    assert not same(ck[2], ck[3], "unet.")
+    assert not same(ck[2], ck[3], "fusion.")
+
+
+def test_configure_stage_flags():
+    model = build_model(get_config("lite"), "I")
+    configure_stage(model, 3)
+    assert not any(p.requires_grad for p in model.detector.parameters())
+    assert not model.detector.training
+    assert all(p.requires_grad for p in model.unet.parameters())
+    configure_stage(model, 2)
+    assert all(p.requires_grad for p in model.detector.parameters()) and model.detector.training
+
+
+def test_settings_without_detection_skip_stages(tmp_path, ssc_train):
+    res = train(lite((2, 5, 5)), setting="III", ssc_dataset=ssc_train, det_dataset=None, collate=collate,
+                out_dir=tmp_path, progress=False)
+    assert sorted(k for k in res if k != "model") == [1]
+    assert not (tmp_path / "stage2.pt").exists()
+
+
+def test_resume_reaches_the_uninterrupted_weights(tmp_path, ssc_train):
+    torch.set_num_threads(1)
+    cfg = lite((5, 0, 0))
+
+    def run(out, stop_at=None, resume=False):
+        torch.manual_seed(0)
+        model = build_model(cfg, "III")
+
+        def on_step(rec):
+            if stop_at is not None and rec["step"] == stop_at:
+                raise KeyboardInterrupt
+
+        train_stage(model, ssc_train, collate, cfg, setting="III", stage=1, steps=5, out_dir=out,
+                    device=torch.device("cpu"), resume=resume, ckpt_every=2, progress=False, on_step=on_step)
+        return params_of(model)
+
+    full = run(tmp_path / "a")
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "b", stop_at=3)                 # dies after step 3; last.pt holds step 2
+    assert load_checkpoint(tmp_path / "b" / "last.pt")["step"] == 2
+    resumed = run(tmp_path / "b", resume=True)
+    assert full.keys() == resumed.keys()
+    for k in full:
+        assert torch.equal(full[k], resumed[k]), k
+    hist = load_checkpoint(tmp_path / "b" / "stage1.pt")["history"]
+    assert [h["step"] for h in hist] == [0, 1, 2, 3, 4]
+
+
+def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path, ssc_train, monkeypatch):
+    import ocsop_lite.training as tr
+
+    real = tr.stage_loss
+    calls = {"n": 0}
+
+    def poisoned(*a, **k):
+        terms = real(*a, **k)
+        calls["n"] += 1
+        if calls["n"] == 3:                            # step index 2
+            terms["total"] = terms["total"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(tr, "stage_loss", poisoned)
+    cfg = lite((5, 0, 0))
+    model = build_model(cfg, "III")
+    with pytest.raises(TrainingError, match="non-finite loss at step 2"):
+        train_stage(model, ssc_train, collate, cfg, setting="III", stage=1, steps=5, out_dir=tmp_path,
+                    device=torch.device("cpu"), ckpt_every=1, progress=False)
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert ck["step"] == 2 and not ck["done"]
+    assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_bad_checkpoints_are_named(tmp_path, ssc_train):
+    bad = tmp_path / "broken.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(TrainingError, match="broken.pt: not a readable checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(TrainingError, match="missing.pt: checkpoint not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    cfg = lite((1, 0, 0))
+    train(cfg, setting="III", ssc_dataset=ssc_train, det_dataset=None, collate=collate, out_dir=tmp_path / "r",
+          progress=False)
+    ck = load_checkpoint(tmp_path / "r" / "stage1.pt")
+    other = dataclasses.replace(cfg, unet=dataclasses.replace(cfg.unet, channels=(16, 24, 48)))
+    with pytest.raises(TrainingError, match=r"unet\.channels: checkpoint \(16, 32, 48\) vs model \(16, 24, 48\)"):
+        load_into(build_model(other, "III"), ck, other, "stage1.pt")
+    # a budget change is not structural: the weights load
+    load_into(build_model(lite((9, 9, 9)), "III"), ck, lite((9, 9, 9)))
+    # weights of another setting: named
+    with pytest.raises(TrainingError, match="setting I"):
+        load_into(build_model(cfg, "I"), ck, cfg)
+    model, cfg2, _ = model_from_checkpoint(tmp_path / "r" / "stage1.pt")
+    assert cfg2 == cfg and not model.training
+
+
+DDP_SCRIPT = r"""
+import os, sys, torch, torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from ocsop_lite.config import get_config
+from ocsop_lite.data.dataset import SemanticKITTIDataset, collate
+from ocsop_lite.model.ocsop import build_model
+from ocsop_lite.training import train_stage
+torch.set_num_threads(1)
+dist.init_process_group("gloo")
+rank = dist.get_rank()
+cfg = get_config("lite")
+ds = SemanticKITTIDataset(sys.argv[1], cfg, split=["00", "08"], require_label=True, cache=True)
+torch.manual_seed(0)
+model = build_model(cfg, "III")
+init = torch.cat([p.detach().flatten().clone() for p in model.parameters()])
+train_stage(model, ds, collate, cfg, setting="III", stage=1, steps=1, out_dir=sys.argv[2], device=torch.device("cpu"),
+            progress=False, rank=rank, world=2, wrap=lambda m: DDP(m, find_unused_parameters=True))
+flat = torch.cat([p.detach().flatten() for p in model.parameters()])
+gathered = [torch.zeros_like(flat) for _ in range(2)]
+dist.all_gather(gathered, flat)
+if rank == 0:
+    print("IDENTICAL", bool(torch.equal(gathered[0], gathered[1])), "MOVED", bool(not torch.equal(init, flat)))
+dist.destroy_process_group()
+"""
+
+
+def test_ddp_two_processes_keep_identical_parameters(tmp_path):
+    script = tmp_path / "ddp.py"
+    script.write_text(DDP_SCRIPT)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", "29517", str(script), str(SAMPLES / "semantic_kitti"), str(tmp_path / "run")]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "IDENTICAL True MOVED True" in r.stdout, r.stdout + r.stderr[-2000:]
+
+
+def cli(*args, cwd=REPO):
+    return subprocess.run([sys.executable, "-m", "ocsop_lite", *args], capture_output=True, text=True, cwd=cwd,
+                          env=dict(os.environ, OMP_NUM_THREADS="2"), timeout=600)
+
+
+def test_train_predict_evaluate_cli(tmp_path):
+    run = tmp_path / "run"
+    r = cli("train", "--data", str(SAMPLES), "--out", str(run), "--setting", "I", "--steps", "1", "1", "1",
+            "--no-progress", "--device", "cpu")
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout)
+    assert summary["setting"] == "I" and summary["stage3"]["steps"] == 1
+    pred = tmp_path / "pred"
+    r = cli("predict", "--checkpoint", str(run / "stage3.pt"), "--root", str(SAMPLES / "semantic_kitti"),
+            "--out", str(pred), "--sequences", "08", "--no-progress", "--device", "cpu")
+    assert r.returncode == 0, r.stderr[-3000:]
+    files = sorted((pred / "sequences" / "08" / "predictions").glob("*.label"))
+    assert files and all(f.stat().st_size == 256 * 256 * 32 * 2 for f in files)
+    r = cli("evaluate", "--pred", str(pred), "--gt", str(SAMPLES / "semantic_kitti"), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout)
+    assert {"iou", "precision", "recall", "miou", "miou_obj", "miou_bg", "per_class"} <= set(m)
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    r = cli("train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and r.stderr.startswith("error: --data") and "Traceback" not in r.stderr
+    bad = tmp_path / "x.pt"
+    bad.write_bytes(b"\x00" * 10)
+    r = cli("predict", "--checkpoint", str(bad), "--root", str(SAMPLES / "semantic_kitti"), "--out", str(tmp_path / "p"))
+    assert r.returncode == 2 and "x.pt: not a readable checkpoint" in r.stderr and "Traceback" not in r.stderr
