@@ -1,5 +1,5 @@
 """Evaluation: semantic scene completion metrics as the official SemanticKITTI script
-computes them, restricted to the camera FoV as well, and detection AP of the object branch.
+computes them, restricted to the camera FoV as well.
 
 The paper says (Sec. IV-B, Tables I and II): IoU "focuses solely on the occupancy status",
 mIoU is the mean of the per-class IoUs of the 19 semantic classes, "all IoU calculations
@@ -40,13 +40,8 @@ Where we differ, and why (the API does not say what a 0/0 means):
   z > 0 (``geometry.fov_mask`` with the sequence's calib: K = P2[:3, :3], T = Tr).
 * All metrics are returned in percent (as the paper's tables print them).
 
-Detection AP (``detection_ap``): the paper trains the branch on KITTI object detection but
-reports no AP. We score it the KITTI way, as the most familiar choice: per class, greedy
-matching of detections in descending score to the unmatched ground-truth box of the same
-class with the highest rotated IoU >= threshold (KITTI: Car 0.7, Pedestrian/Cyclist 0.5),
-bird's-eye-view or 3D IoU, and AP over the 40 recall positions 1/40 .. 1 with interpolated
-precision (KITTI's AP|R40). We do not split by KITTI difficulty (easy/moderate/hard): the
-synthetic world has no 2D-box heights or occlusion levels that would make it meaningful.
+Detection AP of the object branch lives in ``ocsop_lite/detection_eval.py`` (KITTI AP|R40
+in BEV and 3D with the fast rotated IoU of ``model/nms.py``, plus candidate recall).
 
 Shapes: volumes are (X, Y, Z) learning ids, index order of the grid (any equal shapes work,
 e.g. (B, X, Y, Z) batches); boxes are LiDAR (N, 7) [x, y, z, l, w, h, yaw].
@@ -348,145 +343,6 @@ def evaluate_tree(pred_root, gt_root, sequences=None, *, fov: bool = True, absen
     return res
 
 
-# --------------------------------------------------------------------------- detection AP
-def _bev_polygon(box):
-    from shapely.geometry import Polygon
-
-    x, y, _, l, w, _, yaw = (float(v) for v in box)
-    c, s = math.cos(yaw), math.sin(yaw)
-    pts = [(x + c * dx - s * dy, y + s * dx + c * dy)
-           for dx, dy in ((l / 2, w / 2), (-l / 2, w / 2), (-l / 2, -w / 2), (l / 2, -w / 2))]
-    return Polygon(pts)
-
-
-def box_iou(boxes_a, boxes_b, mode: str = "bev") -> np.ndarray:
-    """Rotated IoU (Na, Nb) float64 of LiDAR boxes (N, 7), bird's-eye view or 3D.
-
-    Exact polygon intersection with shapely (evaluation only; the fast rotated IoU of the
-    NMS lives in the model). 3D: BEV intersection area x overlap in z / union volume.
-    """
-    a = np.atleast_2d(np.asarray(boxes_a, dtype=np.float64)).reshape(-1, 7)
-    b = np.atleast_2d(np.asarray(boxes_b, dtype=np.float64)).reshape(-1, 7)
-    if mode not in ("bev", "3d"):
-        raise ValueError(f"mode must be 'bev' or '3d', got {mode!r}")
-    out = np.zeros((len(a), len(b)))
-    pa, pb = [_bev_polygon(x) for x in a], [_bev_polygon(x) for x in b]
-    for i in range(len(a)):
-        for j in range(len(b)):
-            inter = pa[i].intersection(pb[j]).area
-            if inter <= 0:
-                continue
-            if mode == "bev":
-                union = a[i, 3] * a[i, 4] + b[j, 3] * b[j, 4] - inter
-            else:
-                zo = max(0.0, min(a[i, 2] + a[i, 5] / 2, b[j, 2] + b[j, 5] / 2)
-                         - max(a[i, 2] - a[i, 5] / 2, b[j, 2] - b[j, 5] / 2))
-                inter = inter * zo
-                union = a[i, 3] * a[i, 4] * a[i, 5] + b[j, 3] * b[j, 4] * b[j, 5] - inter
-            out[i, j] = inter / union if union > 0 else 0.0
-    return out
-
-
-def average_precision_r40(tp, scores, n_gt: int) -> float:
-    """KITTI AP|R40 (percent) of detections (tp flags, scores) against n_gt objects.
-
-    Sort by descending score; precision/recall after each detection; interpolated
-    precision p(r) = max precision at recall >= r; mean of p(r) over r = 1/40 .. 40/40.
-    """
-    if n_gt == 0:
-        return float("nan")
-    tp = np.asarray(tp, dtype=np.float64)
-    if tp.size == 0:
-        return 0.0
-    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
-    ctp = np.cumsum(tp[order])
-    prec = ctp / np.arange(1, len(tp) + 1)
-    rec = ctp / n_gt
-    interp = np.maximum.accumulate(prec[::-1])[::-1]      # max precision at recall >= here
-    total = 0.0
-    for r in np.arange(1, 41) / 40.0:
-        idx = np.nonzero(rec >= r - 1e-12)[0]
-        total += interp[idx[0]] if idx.size else 0.0
-    return 100.0 * total / 40.0
-
-
-class DetectionAP:
-    """Accumulates detections over a split; ``compute()`` gives per-class AP|R40 (percent).
-
-        ap = DetectionAP(class_names=cfg.det.classes)
-        ap.add(out["boxes"][b], out["scores"][b], out["labels"][b], batch["boxes"][b], batch["box_labels"][b])
-        ap.compute()   # {"mode", "thresholds", "per_class": {"Car": AP, ...}, "map", "n_gt"}
-
-    Thresholds default to KITTI's (Car 0.7, others 0.5). A class with no ground-truth box
-    gets NaN and is left out of ``map``.
-    """
-
-    KITTI_THRESHOLDS = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
-
-    def __init__(self, class_names=("Car", "Pedestrian", "Cyclist"), mode: str = "bev", thresholds=None):
-        self.class_names = tuple(class_names)
-        self.mode = mode
-        th = thresholds if thresholds is not None else [self.KITTI_THRESHOLDS.get(c, 0.5) for c in self.class_names]
-        self.thresholds = tuple(float(t) for t in (th if not np.isscalar(th) else [th] * len(self.class_names)))
-        if len(self.thresholds) != len(self.class_names):
-            raise ValueError("one IoU threshold per class expected")
-        self._tp = [[] for _ in self.class_names]
-        self._scores = [[] for _ in self.class_names]
-        self._n_gt = [0 for _ in self.class_names]
-
-    def add(self, boxes, scores, labels, gt_boxes, gt_labels) -> None:
-        """One frame: detections (n, 7), (n,), (n,) and ground truth (m, 7), (m,)."""
-        def arr(x, dt):
-            return np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, dtype=dt)
-        boxes, scores, labels = arr(boxes, np.float64).reshape(-1, 7), arr(scores, np.float64).reshape(-1), arr(labels, np.int64).reshape(-1)
-        gt_boxes, gt_labels = arr(gt_boxes, np.float64).reshape(-1, 7), arr(gt_labels, np.int64).reshape(-1)
-        if not (len(boxes) == len(scores) == len(labels)) or len(gt_boxes) != len(gt_labels):
-            raise ValueError(f"boxes {boxes.shape}, scores {scores.shape}, labels {labels.shape}, "
-                             f"gt_boxes {gt_boxes.shape}, gt_labels {gt_labels.shape} do not agree")
-        for c in range(len(self.class_names)):
-            d = np.nonzero(labels == c)[0]
-            g = np.nonzero(gt_labels == c)[0]
-            self._n_gt[c] += len(g)
-            d = d[np.argsort(-scores[d], kind="stable")]         # greedy in score order
-            iou = box_iou(boxes[d], gt_boxes[g], self.mode) if len(d) and len(g) else np.zeros((len(d), len(g)))
-            taken = np.zeros(len(g), dtype=bool)
-            for i in range(len(d)):
-                cand = np.where(taken, -1.0, iou[i]) if len(g) else np.zeros(0)
-                j = int(np.argmax(cand)) if len(g) else -1
-                hit = j >= 0 and cand[j] >= self.thresholds[c]
-                if hit:
-                    taken[j] = True
-                self._tp[c].append(1.0 if hit else 0.0)
-                self._scores[c].append(float(scores[d[i]]))
-
-    def compute(self) -> dict:
-        per = {name: average_precision_r40(self._tp[c], self._scores[c], self._n_gt[c])
-               for c, name in enumerate(self.class_names)}
-        return {"mode": self.mode, "thresholds": dict(zip(self.class_names, self.thresholds)),
-                "per_class": per, "map": _mean(list(per.values())),
-                "n_gt": dict(zip(self.class_names, self._n_gt))}
-
-
-def detection_ap(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels, **kwargs) -> dict:
-    """AP|R40 over a list of frames (lists of per-frame arrays); see ``DetectionAP``."""
-    ap = DetectionAP(**kwargs)
-    for f in zip(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels, strict=True):
-        ap.add(*f)
-    return ap.compute()
-
-
-def evaluate_detections(det_pred, det_gt, classes=("Car", "Pedestrian", "Cyclist"), mode: str = "bev",
-                        thresholds=None) -> dict:
-    """AP|R40 from per-frame dicts: ``det_pred[i] = {"boxes", "scores", "labels"}``,
-    ``det_gt[i] = {"boxes", "labels"}`` (what ``inference.evaluate_model`` collects)."""
-    ap = DetectionAP(class_names=classes, mode=mode, thresholds=thresholds)
-    if len(det_pred) != len(det_gt):
-        raise ValueError(f"{len(det_pred)} frames of detections but {len(det_gt)} of ground truth")
-    for d, g in zip(det_pred, det_gt):
-        ap.add(d["boxes"], d["scores"], d["labels"], g["boxes"], g["labels"])
-    return ap.compute()
-
-
 # --------------------------------------------------------------------------- JSON
 def to_jsonable(obj):
     """NaN -> None (JSON null), numpy scalars -> Python, recursively."""
@@ -509,7 +365,5 @@ def summary(metrics: dict) -> dict:
 __all__ = [
     "SSCMetrics", "confusion_matrix", "confusion_matrix_reference", "metrics_from_confusion",
     "upsample_labels", "write_prediction_tree", "prediction_path", "evaluate_tree",
-    "check_prediction_tree", "box_iou", "average_precision_r40", "DetectionAP", "detection_ap",
-    "evaluate_detections",
-    "to_jsonable", "summary",
+    "check_prediction_tree", "to_jsonable", "summary",
 ]

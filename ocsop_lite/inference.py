@@ -42,7 +42,11 @@ def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progre
     from .training import move_batch
 
     metrics = SSCMetrics()
-    det_pred, det_gt = [], []
+    det_eval = None
+    if with_detection and getattr(model, "detector", None) is not None:
+        from .detection_eval import DetectionEvaluator
+
+        det_eval = DetectionEvaluator(classes=cfg.det.classes)
     n = 0
     for batch in tqdm(iterate(dataset, collate), total=len(dataset), desc="evaluate", disable=not progress):
         batch = move_batch(batch, torch.device(device))
@@ -53,16 +57,13 @@ def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progre
         for b in range(pred.shape[0]):
             metrics.add(pred[b], target[b], mask=fov[b])
             n += 1
-            if with_detection and "boxes" in out:
-                det_pred.append({"boxes": out["boxes"][b].cpu().numpy(), "scores": out["scores"][b].cpu().numpy(),
-                                 "labels": out["labels"][b].cpu().numpy()})
-                det_gt.append({"boxes": batch["boxes"][b].cpu().numpy(), "labels": batch["box_labels"][b].cpu().numpy()})
+            if det_eval is not None and "boxes" in out and "boxes" in batch:
+                det_eval.add(out["boxes"][b], out["scores"][b], out["labels"][b], batch["boxes"][b],
+                             batch["box_labels"][b], peak_xy=out["det"]["peak_xy"][b])
     result = metrics.compute()                     # {"all": ..., "fov": ..., "n_frames": ...}
     result["detection"] = None
-    if det_pred:
-        from .detection_eval import evaluate_detections
-
-        result["detection"] = evaluate_detections(det_pred, det_gt, classes=cfg.det.classes)
+    if det_eval is not None:
+        result["detection"] = det_eval.compute()
     return result
 
 

@@ -58,10 +58,62 @@ def test_evaluator_frames_classes_thresholds():
     assert "candidate recall" in format_table(res)
 
 
-def test_agrees_with_evaluation_module():
-    evaluation = pytest.importorskip("ocsop_lite.evaluation")
-    if not hasattr(evaluation, "detection_ap"):
-        pytest.skip("ocsop_lite.evaluation.detection_ap not available")
+def _shapely_iou(a, b, mode):
+    """Independent reference: exact polygon intersection with shapely (test-only dependency)."""
+    from shapely.geometry import Polygon
+
+    def poly(x):
+        x0, y0, _, l, w, _, yaw = (float(v) for v in x)
+        c, s = math.cos(yaw), math.sin(yaw)
+        return Polygon([(x0 + c * dx - s * dy, y0 + s * dx + c * dy)
+                        for dx, dy in ((l / 2, w / 2), (-l / 2, w / 2), (-l / 2, -w / 2), (l / 2, -w / 2))])
+
+    out = torch.zeros(len(a), len(b), dtype=torch.float64)
+    for i, x in enumerate(a):
+        for j, y in enumerate(b):
+            inter = poly(x).intersection(poly(y)).area
+            if mode == "bev":
+                union = float(x[3] * x[4] + y[3] * y[4]) - inter
+            else:
+                zo = max(0.0, min(float(x[2] + x[5] / 2), float(y[2] + y[5] / 2)) - max(float(x[2] - x[5] / 2), float(y[2] - y[5] / 2)))
+                inter *= zo
+                union = float(x[3] * x[4] * x[5] + y[3] * y[4] * y[5]) - inter
+            out[i, j] = inter / union if union > 0 else 0.0
+    return out
+
+
+def _reference_ap(frames, mode, threshold):
+    """Slow, obviously correct AP|R40 of one class: greedy matching frame by frame with
+    shapely IoUs, then the 40-point interpolated precision, all in plain Python loops."""
+    tps, scores, n_gt = [], [], 0
+    for pred, sc, _, gt, _ in frames:
+        n_gt += len(gt)
+        iou = _shapely_iou(pred, gt, mode)
+        taken = [False] * len(gt)
+        for i in sorted(range(len(pred)), key=lambda i: -float(sc[i])):
+            best, bj = -1.0, -1
+            for j in range(len(gt)):
+                if not taken[j] and iou[i, j] > best:
+                    best, bj = float(iou[i, j]), j
+            hit = bj >= 0 and best >= threshold
+            if hit:
+                taken[bj] = True
+            tps.append(1.0 if hit else 0.0)
+            scores.append(float(sc[i]))
+    order = sorted(range(len(tps)), key=lambda i: -scores[i])
+    prec, rec, ctp = [], [], 0.0
+    for k, i in enumerate(order):
+        ctp += tps[i]
+        prec.append(ctp / (k + 1))
+        rec.append(ctp / n_gt)
+    total = 0.0
+    for r in range(1, 41):
+        ps = [p for p, q in zip(prec, rec) if q >= r / 40 - 1e-12]
+        total += max(ps) if ps else 0.0
+    return 100.0 * total / 40
+
+
+def test_agrees_with_a_shapely_reference():
     gen = torch.Generator().manual_seed(0)
     frames = []
     for _ in range(4):
@@ -74,13 +126,12 @@ def test_agrees_with_evaluation_module():
         pred = torch.cat([pred, gt[:2] + torch.tensor([3.0, 0, 0, 0, 0, 0, 0], dtype=torch.float64)])
         frames.append((pred, torch.rand(n + 2, generator=gen, dtype=torch.float64), torch.zeros(n + 2, dtype=torch.long),
                        gt, torch.zeros(n, dtype=torch.long)))
-    cols = list(zip(*frames))
-    ours = evaluate_frames(*cols, classes=("Car",))
+    ours = evaluate_frames(*zip(*frames), classes=("Car",))
     for mode in ("bev", "3d"):
         for th in (0.7, 0.5):
-            theirs = evaluation.detection_ap(*[[t.numpy() for t in c] for c in cols], class_names=("Car",),
-                                             mode=mode, thresholds=[th])
-            assert ours["ap"][mode]["Car"][f"{th:.2f}"] == pytest.approx(theirs["per_class"]["Car"], abs=1e-9)
+            ref = _reference_ap(frames, mode, th)
+            assert ours["ap"][mode]["Car"][f"{th:.2f}"] == pytest.approx(ref, abs=1e-9)
+    assert 0 < ours["ap"]["bev"]["Car"]["0.50"] < 100
 
 
 def test_bad_input_and_recall_edge_cases():

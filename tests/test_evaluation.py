@@ -1,5 +1,5 @@
 """Evaluation: confusion matrix vs a per-voxel loop, hand-computed scores (255, .invalid,
-out-of-FoV voxels), semantic-kitti-api's formulas, the prediction tree, detection AP."""
+out-of-FoV voxels), semantic-kitti-api's formulas, the prediction tree."""
 from __future__ import annotations
 
 import math
@@ -298,46 +298,6 @@ def test_missing_and_wrong_sized_predictions(tmp_path):
     sk.frame_paths(gt, "08", "000005")["invalid"].unlink()
     with pytest.raises(DataFormatError, match=r"voxels/000005\.invalid: missing"):
         ev.evaluate_tree(pr, gt, fov=False)
-
-
-# --------------------------------------------------------------------------- detection AP
-def test_box_iou_hand_and_against_sampling():
-    a = np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 2.0, 0.0]])
-    b = np.array([[2.0, 0.0, 1.0, 4.0, 2.0, 2.0, 0.0], [0.0, 0.0, 0.0, 2.0, 4.0, 2.0, np.pi / 2],
-                  [10.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.3]])
-    bev = ev.box_iou(a, b, "bev")
-    np.testing.assert_allclose(bev, [[1 / 3, 1.0, 0.0]], atol=1e-9)
-    iou3 = ev.box_iou(a, b, "3d")                    # z overlap 1 of 2: inter 2*2*1, union 16 + 16 - 4
-    np.testing.assert_allclose(iou3, [[4 / 28, 1.0, 0.0]], atol=1e-9)
-    rng = np.random.default_rng(0)
-    boxes = np.concatenate([rng.uniform(-1, 1, (4, 3)), rng.uniform(0.5, 3, (4, 3)),
-                            rng.uniform(-np.pi, np.pi, (4, 1))], axis=1)
-    g = np.linspace(-4, 4, 401)                      # BEV area by counting grid points
-    xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-    pts = np.concatenate([xy, np.zeros((len(xy), 1))], axis=1)
-    flat = boxes.copy()
-    flat[:, 2] = 0.0
-    inside = geometry.points_in_boxes(pts, flat)     # (4, N)
-    ref = (inside[:, None] & inside[None]).sum(-1) / (inside[:, None] | inside[None]).sum(-1)
-    np.testing.assert_allclose(ev.box_iou(boxes, boxes, "bev"), ref, atol=0.02)
-
-
-def test_average_precision_hand_computed():
-    # 2 GT cars; detections by score: TP, FP, TP -> precision 1, 1/2, 2/3; recall 1/2, 1/2, 1
-    # interpolated: 1 for r <= 1/2 (20 of 40 positions), 2/3 above -> AP = (20 + 40/3) / 40
-    gt = np.array([[0, 0, 0, 4, 2, 1.5, 0], [10, 5, 0, 4, 2, 1.5, 0.5]], dtype=float)
-    det = np.array([[0, 0, 0, 4, 2, 1.5, 0], [20, -5, 0, 4, 2, 1.5, 0], [10.1, 5, 0, 4, 2, 1.5, 0.5]])
-    r = ev.detection_ap([det], [np.array([0.9, 0.8, 0.7])], [np.zeros(3, int)], [gt], [np.zeros(2, int)])
-    assert r["per_class"]["Car"] == pytest.approx(100 * (20 + 40 / 3) / 40)
-    assert math.isnan(r["per_class"]["Pedestrian"])  # no GT pedestrians
-    assert r["map"] == pytest.approx(r["per_class"]["Car"])
-    # a duplicate of a matched box is a false positive; a wrong class is no match
-    r2 = ev.detection_ap([np.concatenate([gt, gt[:1]])], [np.array([0.9, 0.8, 0.95])],
-                         [np.array([0, 1, 0])], [gt], [np.zeros(2, int)])
-    # Car: scores 0.95 (TP), 0.9 (duplicate: FP); GT 2 -> recall reaches 1/2 only
-    assert r2["per_class"]["Car"] == pytest.approx(50.0)
-    assert r2["n_gt"] == {"Car": 2, "Pedestrian": 0, "Cyclist": 0}
-    assert ev.average_precision_r40([], [], 3) == 0.0
 
 
 def test_jsonable_nan_is_null():
