@@ -890,3 +890,66 @@ def summary_lines(res: dict) -> list[str]:
         lines.append(f"target {tg['name']}: {val} vs {tg['target']:g} -> {state}")
     lines += [f"note: {n}" for n in res["notes"]]
     return lines
+
+
+def markdown(res: dict) -> str:
+    """The figures as Markdown tables (for docs/benchmarks.md and the README)."""
+    f, t, g, r, m = res["forward_ms"], res["train_step_ms"], res["gflops"], res["ratios"], res["machine"]
+    mem = res["peak_mem_mb"]
+    out = [f"Measured with `python -m ocsop_lite bench --preset {res['preset']} --device {res['device']}` "
+           f"(torch {res['torch']}, {res['threads']} threads, median of {res['reps']} {'cold (--quick)' if res['quick'] else 'warm'} runs, batch 1) on "
+           f"{m['cpu']}{', ' + m['gpu'] if m.get('gpu') else ''} ({m['cores']} cores); load average "
+           f"{res['load_before'][0]:.2f} before, {res['load_after'][0]:.2f} after. Ceilings in the same run: "
+           f"matmul {m['matmul_gflops']:.1f} GFLOP/s (n = {m['matmul_n']}), conv3d {m['conv3d_gflops']:.1f} GFLOP/s "
+           f"({m['conv3d_shape']}), copy {m['copy_gbs']:.1f} GB/s.", "",
+           "| stage | forward ms | train step ms | GFLOP | GFLOP/s | time / floor | peak mem MB (fwd, increase) |",
+           "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for k in (*STAGES, "total"):
+        tf = r["to_floor"].get(k)
+        out.append(f"| {k} | {f[k]:.1f} | {t[k]:.1f} | {g['count'][k]:.3f} | {g['achieved'][k]:.1f} | "
+                   f"{'-' if tf is None else f'{tf:.1f}'} | {mem['forward'][k]:.1f} |")
+    ts = res["train_stage_ms"]
+    out += ["", f"Training steps (forward + backward + AdamW): stage 1 {ts['stage1']:.0f} ms, stage 2 {ts['stage2']:.0f} ms, "
+            f"stage 3 {ts['stage3']:.0f} ms (= `train_step_ms.total`), sum {ts['sum_of_stages']:.0f} ms. "
+            f"Process peak RSS {mem['process_peak_rss']:.0f} MB.", ""]
+    rt = res["reference_ms"]
+    sp = r["speedup"]
+    out += ["| ours vs | problem | ours ms | reference ms | speed-up |", "| --- | --- | ---: | ---: | ---: |",
+            f"| lifting scatter loop | {rt['lifting_problem']} | {rt['lifting_gather_ms']:.2f} | "
+            f"{rt['lifting_scatter_reference_ms']:.0f} | {sp['lifting_vs_scatter_reference']:.0f}x |",
+            f"| deformable attention loop | {rt['deformable_attention_problem']} | {rt['deformable_attention_core_ms']:.2f} | "
+            f"{rt['deformable_attention_reference_ms']:.0f} | {sp['deformable_attention_vs_loop_reference']:.0f}x |",
+            f"| Python-loop NMS (pairwise IoU calls) | 50 street candidates | {rt['nms_ours_ms']:.2f} | "
+            f"{rt['nms_python_loop_ms']:.0f} | {sp['nms_vs_python_loop']:.0f}x |"]
+    if "iou_vs_shapely_loop" in sp:
+        out += [f"| shapely IoU, pair loop | {rt['iou_problem']} | {rt['iou_ours_ms']:.2f} | {rt['iou_shapely_loop_ms']:.0f} | "
+                f"{sp['iou_vs_shapely_loop']:.0f}x |",
+                f"| shapely 2 IoU, vectorised | {rt['iou_problem']} | {rt['iou_ours_ms']:.2f} | "
+                f"{rt['iou_shapely_vectorised_ms']:.1f} | {sp['iou_vs_shapely_vectorised']:.1f}x |",
+                f"| shapely NMS, Python loop | 50 street candidates | {rt['nms_ours_ms']:.2f} | {rt['nms_shapely_loop_ms']:.0f} | "
+                f"{sp['nms_vs_shapely_loop']:.0f}x |"]
+    out += ["", "| grid scale | output grid | lifting grid | forward ms |", "| --- | --- | --- | ---: |"]
+    out += [f"| {row['scale']} | {'x'.join(map(str, row['grid']))} | {'x'.join(map(str, row['lift_grid']))} | "
+            f"{row['forward_ms']:.0f} |" for row in res["scaling"]["grid"]]
+    out += ["", "| boxes N | layout | pairs overlapping | IoU N x N ms | NMS ms |", "| ---: | --- | ---: | ---: | ---: |"]
+    for row in res["scaling"]["boxes"]:
+        if row.get("error"):
+            out.append(f"| {row['n']} | {row['layout']} | - | failed: {row['error'][:60]} | - |")
+        else:
+            out.append(f"| {row['n']} | {row['layout']} | {row['overlapping_pairs']:.3f} | {row['iou_ms']:.1f} | {row['nms_ms']:.1f} |")
+    full = res.get("full")
+    if full:
+        bd = ", ".join(f"{k} {v / 1e3:.1f} s" for k, v in full.get("stage_breakdown_ms", {}).items())
+        out += ["", f"Full preset forward ({'x'.join(map(str, full.get('grid', [])))} grid): {full['forward_ms'] / 1e3:.1f} s, "
+                f"peak RSS {full['peak_mb']:.0f} MB{' (' + bd + ')' if bd else ''}."]
+    out += ["", "| target | measured | target | verdict |", "| --- | ---: | ---: | --- |"]
+    for tg in res["targets"]:
+        if tg["measured"] is None:
+            verdict, val = "not measured", "-"
+        else:
+            val = f"{tg['measured']:.3g}"
+            verdict = "met" if tg["met"] else f"missed by {tg['missed_by']:.3g} ({tg['missed_by_factor']:.2f}x)"
+        out.append(f"| {tg['name']} | {val} | {tg['target']:g} | {verdict} |")
+    if res["notes"]:
+        out += [""] + [f"- {n}" for n in res["notes"]]
+    return "\n".join(out) + "\n"

@@ -1,4 +1,4 @@
-"""``python -m ocsop_lite bench [--preset lite|full] [--device cpu|cuda] [--json OUT] [--quick] [--skip-full]``
+"""``python -m ocsop_lite bench [--preset lite|full] [--device cpu|cuda] [--json OUT] [--quick] [--skip-full] [--markdown OUT]``
 
 Speed, memory and the distance to the machine's own limits, per pipeline stage (EDD,
 lifting, U-Net, detection head, NMS, fusion) and in total; see ``ocsop_lite.bench`` for
@@ -21,6 +21,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--preset", choices=["lite", "full"], default="lite", help="named preset (default lite)")
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to run (default cpu)")
     parser.add_argument("--json", metavar="OUT", default=None, help="write the result as one JSON object to OUT")
+    parser.add_argument("--markdown", metavar="OUT", default=None, help="write the figures as Markdown tables to OUT")
     parser.add_argument("--quick", action="store_true",
                         help="smoke run: one repetition, small ceilings and references, scale 4 only")
     parser.add_argument("--skip-full", action="store_true", help="skip the full-preset forward pass (many seconds)")
@@ -41,7 +42,7 @@ def _clean(x):
 
 
 def run(args) -> int:
-    from ..bench import run_benchmark, summary_lines
+    from ..bench import markdown, run_benchmark, summary_lines
 
     if args.reps is not None and args.reps < 1:
         raise UserError(f"--reps must be >= 1, got {args.reps}")
@@ -55,4 +56,7 @@ def run(args) -> int:
     if args.json:
         atomic_write_text(args.json, json.dumps(_clean(res), indent=1) + "\n")
         print(f"wrote {args.json}")
+    if args.markdown:
+        atomic_write_text(args.markdown, markdown(res))
+        print(f"wrote {args.markdown}")
     return 0
