@@ -84,8 +84,8 @@ def flat_metrics(record: dict) -> dict:
 # --------------------------------------------------------------------------- data
 def ensure_data(data_dir, *, frames: int, val_frames: int, seed: int, workers: int | None = None,
                 progress: bool = True) -> Path:
-    """Generate the synthetic data set into ``data_dir`` unless it is already there."""
-    from .data import synthetic
+    """Generate the synthetic data set into ``data_dir`` unless it already holds enough frames."""
+    from .commands.make_data import make_dataset
     from .data.semantic_kitti import list_frames
 
     data_dir = Path(data_dir)
@@ -94,8 +94,7 @@ def ensure_data(data_dir, *, frames: int, val_frames: int, seed: int, workers: i
         have = list_frames(root)
         if len(have) >= frames + val_frames:
             return data_dir
-    synthetic.make_dataset(data_dir, frames=frames, val_frames=val_frames, seed=seed, workers=workers,
-                           progress=progress)
+    make_dataset(data_dir, frames=frames, val_frames=val_frames, seed=seed, workers=workers, progress=progress)
     return data_dir
 
 
@@ -154,8 +153,10 @@ def demo(out_dir, *, cfg: Config, minutes: float = 10.0, device="cpu", seed: int
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    data_dir = Path(data_dir) if data_dir is not None else out_dir / "data"
-    ensure_data(data_dir, frames=frames, val_frames=val_frames, seed=seed, progress=progress)
+    if data_dir is not None:                  # the user's data set, used as it is
+        data_dir = Path(data_dir)
+    else:
+        data_dir = ensure_data(out_dir / "data", frames=frames, val_frames=val_frames, seed=seed, progress=progress)
     t_data = time.perf_counter() - t0
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
     ssc_train, det_train, ssc_val = datasets(cfg, data_dir)

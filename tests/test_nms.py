@@ -158,3 +158,20 @@ def test_corners_convention():
     c = bev_corners(torch.tensor([[1.0, 2.0, 0, 4.0, 2.0, 1.0, math.pi / 2]]))
     # heading along +y: the (+l/2, +w/2) corner is at (1 - 1, 2 + 2)
     assert torch.allclose(c[0, 0], torch.tensor([0.0, 4.0]), atol=1e-6)
+
+
+def test_float32_near_duplicates_do_not_overflow_the_clipper():
+    """Regression: float32 round-off once emitted more clipped vertices than slots (IndexError)."""
+    g = torch.Generator().manual_seed(0)
+    for _ in range(40):
+        n = 50
+        b = torch.zeros(n, 7)
+        b[:, :2] = torch.rand(n, 2, generator=g) * 6
+        b[:, 2] = -1
+        b[:, 3:6] = torch.rand(n, 3, generator=g) * 3 + 0.3
+        b[:, 6] = (torch.rand(n, generator=g) - 0.5) * 6.3
+        b = torch.cat([b, b + torch.randn(n, 7, generator=g) * 1e-4 * torch.tensor([1, 1, 0, 0, 0, 0, 1.0])])
+        iou32 = box_iou_bev(b, b)
+        iou64 = box_iou_bev(b.double(), b.double())
+        assert torch.allclose(iou32.double(), iou64, atol=1e-3)
+        nms_rotated(b, torch.rand(2 * n, generator=g), 0.7)

@@ -52,22 +52,44 @@ def _check_writable(out: Path) -> None:
 
 def run(args) -> int:
     from ..data import synthetic as S
-    from ..data import kitti_object as ko
-    from ..data import semantic_kitti as sk
-    from ..io_utils import atomic_write_text
 
     val = args.frames // 5 if args.val_frames is None else args.val_frames
     if args.seed < 0:
         raise UserError(f"--seed must be >= 0, got {args.seed}")
-    try:
-        specs = S.plan_frames(args.frames, val, args.frames_per_sequence)
-    except ValueError as e:
-        raise UserError(str(e)) from None
     workers = args.workers if args.workers is not None else min(2, os.cpu_count() or 1)
     if workers < 1:
         raise UserError(f"--workers must be >= 1, got {workers}")
     out = Path(args.out)
     _check_writable(out)
+    try:
+        stats = make_dataset(out, frames=args.frames, val_frames=val, seed=args.seed,
+                             frames_per_sequence=args.frames_per_sequence, workers=workers, progress=not args.quiet)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if not args.quiet:
+        print(f"wrote {stats['frames']} frames to {out} ({stats['seconds_per_frame_generate']:.2f} s/frame to generate, "
+              f"{stats['seconds_per_frame_write']:.2f} s to write, per worker)")
+    if args.gallery:
+        from ..data.synthetic_gallery import draw_gallery
+        draw_gallery(out, args.gallery)
+    return 0
+
+
+def make_dataset(out, *, frames: int, val_frames: int, seed: int = 0, frames_per_sequence: int = 100,
+                 workers: int | None = None, progress: bool = True) -> dict:
+    """Write ``frames`` train and ``val_frames`` val frames into ``out`` (both trees); returns the stats.
+
+    Frames are independent (one random stream per frame), so they are generated in parallel
+    across ``workers`` processes and the files are byte-identical for any worker count.
+    """
+    from ..data import kitti_object as ko
+    from ..data import semantic_kitti as sk
+    from ..data import synthetic as S
+    from ..io_utils import atomic_write_text
+
+    specs = S.plan_frames(frames, val_frames, frames_per_sequence)
+    workers = workers if workers is not None else min(2, os.cpu_count() or 1)
+    out = Path(out)
     root = out / "semantic_kitti"
     for seq in sorted({s.sequence for s in specs}):
         sk.write_calib(sk.sequence_dir(root, seq) / "calib.txt", S.camera_for_sequence(seq).calib_txt())
@@ -77,18 +99,18 @@ def run(args) -> int:
 
     results = []
     bar = None
-    if not args.quiet:
+    if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(specs), desc="make-data", unit="frame")
     try:
         if workers == 1:
             for spec in specs:
-                results.append(S.write_frame(out, spec, args.seed))
+                results.append(S.write_frame(out, spec, seed))
                 if bar:
                     bar.update(1)
         else:
             with ProcessPoolExecutor(max_workers=workers) as ex:
-                futs = [ex.submit(S.write_frame, out, spec, args.seed) for spec in specs]
+                futs = [ex.submit(S.write_frame, out, spec, seed) for spec in specs]
                 try:
                     for fu in as_completed(futs):
                         results.append(fu.result())
@@ -106,13 +128,7 @@ def run(args) -> int:
     ko.write_image_set(obj / "ImageSets" / "val.txt", [s.object_id for s in specs if s.split == "val"])
     stats = summarise(results)
     atomic_write_text(out / "synthetic_stats.json", json.dumps(stats, indent=1) + "\n")
-    if not args.quiet:
-        print(f"wrote {len(specs)} frames to {out} ({stats['seconds_per_frame_generate']:.2f} s/frame to generate, "
-              f"{stats['seconds_per_frame_write']:.2f} s to write, per worker)")
-    if args.gallery:
-        from ..data.synthetic_gallery import draw_gallery
-        draw_gallery(out, args.gallery)
-    return 0
+    return stats
 
 
 def summarise(results) -> dict:

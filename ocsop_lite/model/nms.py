@@ -85,6 +85,10 @@ def _clip_half_plane(poly: torch.Tensor, n: torch.Tensor, axis: int, sign: float
     cand = torch.stack([poly, inter], dim=2).reshape(P, 2 * S, 2)            # (P, 2S, 2) interleaved
     mask = torch.stack([keep_v, keep_i], dim=2).reshape(P, 2 * S)            # (P, 2S)
     pos = torch.cumsum(mask, dim=1) - 1                       # target slot of each kept point
+    # A convex n-gon gives at most n + 1 points. Round-off (float32, near-duplicate boxes) can
+    # flip the inside test of a vertex lying on the line and emit more; those extra points are
+    # dropped (they sit on the clipping line, so the area changes by round-off only).
+    mask = mask & (pos <= S)
     pos = torch.where(mask, pos, torch.full_like(pos, S + 1))  # dropped points -> dump slot
     out = poly.new_zeros(P, S + 2, 2)
     out.scatter_(1, pos[..., None].expand(P, 2 * S, 2), cand)               # (P, S + 2, 2)
