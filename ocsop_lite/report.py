@@ -197,8 +197,11 @@ def write_report(out_dir, records: dict, cfg, *, data_info: dict, figures: list[
                   f"IoU {_fmt(b['iou'])} -> {_fmt(a['iou'])}, mIoU {_fmt(b['miou'])} -> {_fmt(a['miou'])}.", ""]
         det = records["I"]["metrics"].get("detection")
         if det:
-            lines += ["Detection quality of setting I's branch (validation frames), the first thing to check "
-                      "when the fusion does not help:", "", "```", json.dumps(det, indent=1)[:3000], "```", ""]
+            from .detection_eval import format_table
+
+            lines += ["Detection quality of setting I's branch on the validation frames (AP|R40 in percent, "
+                      "after NMS), the first thing to check when the fusion does not help:", "",
+                      format_table(det), ""]
         lines += ["One seed and a CPU budget of minutes: differences of a point or two are within the spread "
                   "that `python -m ocsop_lite ablation --seeds 3` measures; read them as an indication, not a result.", ""]
     lines += ["## Table I layout (whole volume)", "", table_per_class(res_all, obj_bg=True), ""]
