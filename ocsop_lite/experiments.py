@@ -148,7 +148,7 @@ def demo(out_dir, *, cfg: Config, minutes: float = 10.0, device="cpu", seed: int
     from .data.dataset import collate
     from .evaluation import to_jsonable
     from .report import loss_curves, per_class_bars, qualitative, write_report
-    from .training import model_from_checkpoint
+    from .training import export_weights, model_from_checkpoint
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -173,7 +173,9 @@ def demo(out_dir, *, cfg: Config, minutes: float = 10.0, device="cpu", seed: int
     loss_curves({f"{s} stage {k}": v["history"] for s, r in records.items() for k, v in r["stages"].items()},
                 out_dir / "loss_curves.png")
     figures.append("loss_curves.png")
-    models = {s: model_from_checkpoint(r["checkpoint"], device=device)[0] for s, r in records.items()}
+    for s, r in records.items():              # weights + config, no optimiser: small enough to ship
+        export_weights(r["checkpoint"], out_dir / f"model_{s}.pt")
+    models = {s: model_from_checkpoint(out_dir / f"model_{s}.pt", device=device)[0] for s in records}
     figures += qualitative({"III": models["III"], "I": models["I"]}, ssc_val, collate, cfg, out_dir, device=device)
     timings = {"data": round(t_data, 1), "train_and_eval": round(t_train, 1),
                "total": round(time.perf_counter() - t0, 1)}

@@ -199,6 +199,19 @@ def load_into(model: torch.nn.Module, ck: dict, cfg: Config, path="checkpoint") 
                             f"{getattr(core, 'setting', '?')} (checkpoint setting {ck.get('setting')}): {e}") from None
 
 
+def export_weights(src, dst) -> int:
+    """Copy a checkpoint without its optimiser and RNG state (what ``data_samples/`` ships).
+
+    The result still loads with ``model_from_checkpoint``; it cannot ``--resume``. Returns
+    the size in bytes.
+    """
+    ck = load_checkpoint(src)
+    slim = {k: v for k, v in ck.items() if k not in ("optimizer", "rng")}
+    slim["optimizer"], slim["exported_from"] = None, str(src)
+    atomic_save_torch(slim, dst)
+    return Path(dst).stat().st_size
+
+
 def model_from_checkpoint(path, device="cpu"):
     """(model in eval mode, cfg, checkpoint dict) from a checkpoint file."""
     from .model.ocsop import build_model
