@@ -149,6 +149,8 @@ class TrainConfig:
     lr: float = 1e-4                 # MonoScene
     weight_decay: float = 1e-4       # MonoScene
     grad_clip: float = 10.0
+    schedule: str = "cosine"         # per stage: linear warm-up, then cosine decay to 0 ("constant": off)
+    warmup: float = 0.05             # fraction of a stage's steps spent warming up
     seed: int = 0
     num_workers: int = 0
 

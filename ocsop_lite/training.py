@@ -22,8 +22,10 @@ We chose, because the paper is silent:
     paper's epochs times the data-set size. ``--minutes`` caps wall-clock on top (a run that
     hits the cap stops early, saves its checkpoint and says so).
   * lite: lr 1e-3 (AdamW, wd 1e-4) instead of MonoScene's 1e-4, because a lite run has a
-    few hundred CPU steps, not 25 epochs of SemanticKITTI; the comparison of the two rates
-    is in docs/choices.md.
+    few hundred CPU steps, not 25 epochs of SemanticKITTI. Each stage warms up linearly over
+    its first 5 % of steps and decays the rate to 0 with a cosine (``lr_at``): with a
+    constant rate the validation mIoU of a lite run swung by several points between
+    neighbouring checkpoints (docs/choices.md has the measurement).
   * One checkpoint per stage (``stage{1,2,3}.pt``) plus ``last.pt`` written every
     ``ckpt_every`` steps inside a stage; all atomic (temp + rename). A checkpoint holds the
     weights, the optimiser, the config, the setting, the stage, the step, the RNG states
@@ -131,6 +133,20 @@ def stage_loss(model, out: dict, batch: dict, cfg: Config, stage: int) -> dict[s
             terms[k] = getattr(cfg.loss, k) * v
     terms["total"] = sum(terms.values())
     return terms
+
+
+def lr_at(step: int, steps: int, cfg: Config) -> float:
+    """Learning rate of ``step`` (0-based) in a stage of ``steps``: linear warm-up over the
+    first ``warmup`` fraction, then cosine decay to 0 (``schedule="cosine"``), or constant.
+    Stateless, so a resumed run gets exactly the rates an uninterrupted one gets."""
+    t = cfg.train
+    if t.schedule == "constant" or steps <= 1:
+        return t.lr
+    warm = int(round(t.warmup * steps))
+    if step < warm:
+        return t.lr * (step + 1) / warm
+    progress = (step - warm) / max(1, steps - warm)
+    return t.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -317,6 +333,8 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
             loss.backward()
             if cfg.train.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, steps, cfg)
             opt.step()
             rec = {"step": step, **{k: round(float(v.detach()), 5) for k, v in terms.items()}}
             history.append(rec)
@@ -369,9 +387,20 @@ def train(cfg: Config, *, setting: str, ssc_dataset, det_dataset, collate, out_d
     model = build_model(cfg, setting=setting).to(device)
     results = {}
     budget_left = minutes
+    loaded = False
     for stage in stages:
         if not stage_uses(setting, stage):
             continue
+        if not loaded and not results:
+            # a run that starts at a later stage (--stage 2, --stage 3) continues from the
+            # newest earlier stage checkpoint in out_dir, as the paper's schedule requires
+            earlier = [k for k in range(stage - 1, 0, -1) if (out_dir / f"stage{k}.pt").exists()]
+            if earlier:
+                load_into(model, load_checkpoint(out_dir / f"stage{earlier[0]}.pt"), cfg, out_dir / f"stage{earlier[0]}.pt")
+            elif stage > 1 and stage_uses(setting, stage - 1):
+                raise UserError(f"stage {stage} of setting {setting} starts from stage {stage - 1}'s weights, "
+                                f"but {out_dir / f'stage{stage - 1}.pt'} does not exist (train --stage {stage - 1} first)")
+            loaded = True
         final = out_dir / f"stage{stage}.pt"
         if resume and final.exists():
             ck = load_checkpoint(final)

@@ -223,3 +223,32 @@ def test_cli_errors_are_one_line(tmp_path):
     bad.write_bytes(b"\x00" * 10)
     r = cli("predict", "--checkpoint", str(bad), "--root", str(SAMPLES / "semantic_kitti"), "--out", str(tmp_path / "p"))
     assert r.returncode == 2 and "x.pt: not a readable checkpoint" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_later_stage_starts_from_the_earlier_checkpoint(tmp_path, ssc_train):
+    from ocsop_lite.errors import UserError
+
+    cfg = lite((2, 2, 2))
+    with pytest.raises(UserError, match=r"stage1\.pt does not exist"):
+        train(cfg, setting="I", ssc_dataset=ssc_train, det_dataset=ssc_train, collate=collate, out_dir=tmp_path,
+              stages=(2,), progress=False)
+    train(cfg, setting="I", ssc_dataset=ssc_train, det_dataset=ssc_train, collate=collate, out_dir=tmp_path,
+          stages=(1,), progress=False)
+    train(cfg, setting="I", ssc_dataset=ssc_train, det_dataset=ssc_train, collate=collate, out_dir=tmp_path,
+          stages=(2,), progress=False)
+    s1 = load_checkpoint(tmp_path / "stage1.pt")["model"]
+    s2 = load_checkpoint(tmp_path / "stage2.pt")["model"]
+    assert same(s1, s2, "unet.")            # the U-Net came from stage 1, untouched by stage 2
+
+
+def test_lr_schedule_warms_up_and_decays():
+    from ocsop_lite.training import lr_at
+
+    cfg = lite((100, 0, 0))
+    rates = [lr_at(i, 100, cfg) for i in range(100)]
+    assert rates[0] == pytest.approx(cfg.train.lr / 5)          # 5 warm-up steps
+    assert rates[4] == pytest.approx(cfg.train.lr)
+    assert all(a >= b for a, b in zip(rates[4:], rates[5:]))    # then non-increasing
+    assert rates[-1] < 0.01 * cfg.train.lr
+    const = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, schedule="constant"))
+    assert {lr_at(i, 100, const) for i in range(100)} == {cfg.train.lr}
