@@ -6,10 +6,15 @@
 evaluates both and writes ``report.md`` + ``metrics.json`` + figures.
 
 Equal budgets (we chose, the paper does not say how its Table II runs were budgeted):
-every setting gets the same number of optimiser steps on the SSC task. Settings I and II
-spend ``s1`` steps in stage 1 and ``s3`` in stage 3, plus ``s2`` detection-only steps in
-stage 2 (the extra cost of the object branch, reported as wall time); settings III and IV
-spend ``s1 + s3`` steps in stage 1. Same data, same seeds, same evaluation.
+every setting gets the same number of optimiser steps, s1 + s2 + s3. Settings I and II
+spend them in the three stages; settings III and IV, which have no detection branch,
+spend all of them in stage 1. Every setting's backbone is therefore updated the same
+number of times; III and IV even get s2 more SSC steps than I and II (the object branch
+has to earn its gain against that). Our first rule, equal SSC steps (III = s1 + s3 in
+stage 1), gave I a lead on the background classes too (mIoU_bg 15.9 vs 7.4, one seed,
+constant lr), which the object branch cannot explain; I's 300 extra backbone updates in
+stage 2 were a confound, so that rule was dropped.
+Same data, same seeds, same evaluation.
 """
 from __future__ import annotations
 
@@ -28,11 +33,11 @@ SETTINGS = ("I", "II", "III", "IV")
 
 
 def setting_steps(cfg: Config, setting: str) -> tuple[int, int, int]:
-    """Per-stage steps of a setting under the equal-SSC-budget rule."""
+    """Per-stage steps of a setting under the equal-budget rule (same total optimiser steps)."""
     s1, s2, s3 = cfg.train.steps
     if setting in ("I", "II"):
         return (s1, s2, s3)
-    return (s1 + s3, 0, 0)
+    return (s1 + s2 + s3, 0, 0)
 
 
 def run_setting(cfg: Config, setting: str, *, ssc_train, det_train, ssc_val, collate, out_dir,
@@ -131,7 +136,8 @@ def ablation(cfg: Config, data_dir, out_dir, *, settings=SETTINGS, seeds=(0,), d
     table_fov = table_ablation({s: [r["metrics"]["all"] if r["metrics"].get("fov") is None else r["metrics"]["fov"]
                                     for r in records[s]] for s in settings}, fov=True)
     text = (f"# Ablation (Table II form), {cfg.preset} preset, seeds {list(seeds)}\n\n"
-            f"Equal SSC budget: steps per setting {[setting_steps(cfg, s) for s in settings]}.\n\n"
+            f"Equal budget (same total optimiser steps): steps per setting "
+            f"{dict((s, setting_steps(cfg, s)) for s in settings)}.\n\n"
             f"## Whole volume\n\n{table}\n## Camera field of view\n\n{table_fov}")
     atomic_write_text(out_dir / "table2.md", text)
     return records
@@ -144,7 +150,7 @@ DEMO_VAL_FRAMES = 12        # validation frames (sequence 08)
 
 def demo(out_dir, *, cfg: Config, minutes: float = 10.0, device="cpu", seed: int = 0, progress: bool = True,
          frames: int = DEMO_TRAIN_FRAMES, val_frames: int = DEMO_VAL_FRAMES, data_dir=None) -> dict:
-    """The main job: data -> settings I (three stages) and III (equal SSC budget) -> report."""
+    """The main job: data -> settings I (three stages) and III (equal budget) -> report."""
     from .data.dataset import collate
     from .evaluation import to_jsonable
     from .report import loss_curves, per_class_bars, qualitative, write_report

@@ -1,7 +1,7 @@
 """``python -m ocsop_lite demo``: the project's main job, with no other arguments.
 
 Generates the synthetic data set (or reuses it), trains setting I's three stages and the
-setting III baseline on an equal SSC budget, evaluates both on the validation sequence and
+setting III baseline on an equal budget (the same total optimiser steps), evaluates both on the validation sequence and
 writes ``OUT/report.md``, ``OUT/metrics.json`` and the figures.
 """
 from __future__ import annotations
