@@ -172,8 +172,8 @@ class Config:
 
 
 def _lite() -> Config:
-    # a CPU budget of a few hundred steps per stage; lr 1e-3 (see training.py)
-    return Config(preset="lite", train=TrainConfig(steps=(300, 300, 300), lr=1e-3))
+    # a CPU budget of a few hundred steps per stage (stage 2 is the cheapest); lr 1e-3 (see training.py)
+    return Config(preset="lite", train=TrainConfig(steps=(200, 500, 200), lr=1e-3))
 
 
 def _full() -> Config:

@@ -144,8 +144,8 @@ def ablation(cfg: Config, data_dir, out_dir, *, settings=SETTINGS, seeds=(0,), d
 
 
 # --------------------------------------------------------------------------- demo
-DEMO_TRAIN_FRAMES = 48      # synthetic training frames (sequences 00-07)
-DEMO_VAL_FRAMES = 12        # validation frames (sequence 08)
+DEMO_TRAIN_FRAMES = 96      # synthetic training frames (sequences 00-07)
+DEMO_VAL_FRAMES = 16        # validation frames (sequence 08)
 
 
 def demo(out_dir, *, cfg: Config, minutes: float = 10.0, device="cpu", seed: int = 0, progress: bool = True,

@@ -14,8 +14,8 @@ def add_arguments(p) -> None:
     p.add_argument("--data", default=None, help="existing make-data output to use (default OUT/data, generated)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
-    p.add_argument("--frames", type=int, default=None, help="synthetic training frames (default 48)")
-    p.add_argument("--val-frames", type=int, default=None, help="synthetic validation frames (default 12)")
+    p.add_argument("--frames", type=int, default=None, help="synthetic training frames (default 96)")
+    p.add_argument("--val-frames", type=int, default=None, help="synthetic validation frames (default 16)")
     p.add_argument("--no-progress", action="store_true")
     add_config_arguments(p)
 
