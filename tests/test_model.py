@@ -67,9 +67,16 @@ def test_setting_IV_outputs_and_depth_source(lite):
 
 
 def test_settings_with_object_branch_need_it(lite):
-    for s in ("I", "II"):
-        with pytest.raises(ValueError, match="object branch"):
-            build_model(lite, s)
+    from ocsop_lite.model.fusion import BoxFusion, ConcatBoxFusion
+
+    assert isinstance(build_model(lite, "I").fusion, BoxFusion)          # built from the config
+    assert isinstance(build_model(lite, "II").fusion, ConcatBoxFusion)
+    assert build_model(lite, "III").detector is None and build_model(lite, "IV").fusion is None
+    det = build_model(lite, "I").detector
+    with pytest.raises(ValueError, match="both detector= and fusion="):
+        build_model(lite, "I", detector=det)
+    with pytest.raises(ValueError, match="no detection branch"):
+        build_model(lite, "III", detector=det)
     with pytest.raises(ValueError, match="setting"):
         build_model(lite, "V")
 
