@@ -202,8 +202,16 @@ def write_report(out_dir, records: dict, cfg, *, data_info: dict, figures: list[
             lines += ["Detection quality of setting I's branch on the validation frames (AP|R40 in percent, "
                       "after NMS), the first thing to check when the fusion does not help:", "",
                       format_table(det), ""]
-        lines += ["One seed and a CPU budget of minutes: differences of a point or two are within the spread "
-                  "that `python -m ocsop_lite ablation --seeds 3` measures; read them as an indication, not a result.", ""]
+        if det:
+            recall, loose = det.get("candidate_recall"), det["map"].get("bev@loose")
+            if (recall is not None and recall < 0.5) or (loose is not None and loose < 10):
+                lines += [f"The detection branch is weak here (candidate recall {recall:.2f}, BEV mAP at the loose "
+                          f"thresholds {loose:.1f}): the boxes that reach the fusion are mostly not objects, so "
+                          "setting I cannot show the paper's object-centric gain in this run. Train stage 2 longer "
+                          "(`--steps S1 S2 S3`) and on more frames before reading anything into I vs III.", ""]
+        lines += ["One seed and a CPU budget of minutes; the spread over seeds is not measured by the demo "
+                  "(`python -m ocsop_lite ablation --seeds 3` measures it). Read the differences as an indication, "
+                  "not a result.", ""]
     lines += ["## Table I layout (whole volume)", "", table_per_class(res_all, obj_bg=True), ""]
     if res_fov:
         lines += ["## Table I layout (camera field of view)", "", table_per_class(res_fov, fov=True, obj_bg=True), ""]
