@@ -89,7 +89,7 @@ class EDDConfig:
     lift_scales: tuple[int, ...] = (2, 4, 8)   # decoder output strides used for lifting (summed)
     depth_bins: int = 32             # D
     depth_min: float = 2.0           # metres (camera z); the volume starts ~2-3 m ahead of cam-2
-    depth_max: float = 60.0          # beyond the farthest corner of the 51.2 m volume
+    depth_max: float = 60.0          # metres; the farthest in-view voxel is ~50.5 m ahead, so the last bins stay unread
     depth_spacing: str = "lid"       # "uniform" | "lid" (CaDDN) | "sid" (spacing-increasing)
 
 
@@ -149,6 +149,7 @@ class TrainConfig:
     lr: float = 1e-4                 # MonoScene
     weight_decay: float = 1e-4       # MonoScene
     grad_clip: float = 10.0
+    stage2_backbone: bool = True     # train the backbone with the head in stage 2 (False: frozen)
     schedule: str = "cosine"         # per stage: linear warm-up, then cosine decay to 0 ("constant": off)
     warmup: float = 0.05             # fraction of a stage's steps spent warming up
     seed: int = 0

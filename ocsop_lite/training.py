@@ -93,8 +93,10 @@ def stage_uses(setting: str, stage: int) -> bool:
     return setting in ("I", "II")
 
 
-def configure_stage(model: torch.nn.Module, stage: int) -> list[torch.nn.Parameter]:
-    """Set requires_grad / train-eval modes for a stage; return the parameters to optimise."""
+def configure_stage(model: torch.nn.Module, stage: int, train_backbone: bool = True) -> list[torch.nn.Parameter]:
+    """Set requires_grad / train-eval modes for a stage; return the parameters to optimise.
+
+    ``train_backbone=False`` freezes the backbone (EDD) in stage 2 (cfg.train.stage2_backbone)."""
     core = model.module if hasattr(model, "module") else model
     model.train()
     for p in core.parameters():
@@ -102,6 +104,12 @@ def configure_stage(model: torch.nn.Module, stage: int) -> list[torch.nn.Paramet
     if stage == 3 and getattr(core, "detector", None) is not None:
         core.detector.requires_grad_(False)      # the paper: freeze the detection head
         core.detector.eval()                      # ... and its normalisation statistics
+    if stage == 2 and not train_backbone:
+        for name in ("edd", "pl_stem"):           # stage 2 on a frozen, pre-trained backbone
+            part = getattr(core, name, None)
+            if part is not None:
+                part.requires_grad_(False)
+                part.eval()
     params = [p for p in core.parameters() if p.requires_grad]
     return params
 
@@ -296,7 +304,7 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
 
     out_dir = Path(out_dir)
     core = model.module if hasattr(model, "module") else model
-    params = configure_stage(core, stage)
+    params = configure_stage(core, stage, train_backbone=cfg.train.stage2_backbone)
     if wrap is not None:
         model = wrap(core)
     opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)

@@ -71,6 +71,10 @@ def test_configure_stage_flags():
     assert all(p.requires_grad for p in model.unet.parameters())
     configure_stage(model, 2)
     assert all(p.requires_grad for p in model.detector.parameters()) and model.detector.training
+    assert all(p.requires_grad for p in model.edd.parameters())
+    configure_stage(model, 2, train_backbone=False)           # cfg.train.stage2_backbone = False
+    assert not any(p.requires_grad for p in model.edd.parameters()) and not model.edd.training
+    assert all(p.requires_grad for p in model.detector.parameters())
 
 
 def test_settings_without_detection_skip_stages(tmp_path, ssc_train):
