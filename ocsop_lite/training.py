@@ -23,9 +23,9 @@ We chose, because the paper is silent:
     hits the cap stops early, saves its checkpoint and says so).
   * lite: lr 1e-3 (AdamW, wd 1e-4) instead of MonoScene's 1e-4, because a lite run has a
     few hundred CPU steps, not 25 epochs of SemanticKITTI. Each stage warms up linearly over
-    its first 5 % of steps and decays the rate to 0 with a cosine (``lr_at``): with a
-    constant rate the validation mIoU of a lite run swung by several points between
-    neighbouring checkpoints (docs/choices.md has the measurement).
+    its first 5 % of steps and decays the rate to 0 with a cosine (``lr_at``): on the demo
+    data, setting III reached validation mIoU 8.07 after 600 steps with it and 4.34 with
+    a constant rate (one seed each; docs/choices.md).
   * One checkpoint per stage (``stage{1,2,3}.pt``) plus ``last.pt`` written every
     ``ckpt_every`` steps inside a stage; all atomic (temp + rename). A checkpoint holds the
     weights, the optimiser, the config, the setting, the stage, the step, the RNG states
