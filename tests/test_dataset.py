@@ -266,3 +266,37 @@ def test_pictures_of_an_item(tiny_root, tmp_path):
     for name in ("img.png", "bev.png", "3d.png"):
         assert sk.read_image(tmp_path / name).shape[2] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["3d.png", "bev.png", "img.png", "sk"]   # no temp files
+
+
+def test_external_depth_for_setting_iv(tmp_path):
+    """ext_depth=FOLDER reads sequences/SS/FOLDER/NNNNNN.png, crops and min-pools it like the
+    rendered depth; a missing file is named; setting IV then uses it instead of the noisy depth."""
+    import shutil
+    from pathlib import Path
+
+    from ocsop_lite.config import get_config
+    from ocsop_lite.data import semantic_kitti as sk
+    from ocsop_lite.data.dataset import SemanticKITTIDataset, collate
+    from ocsop_lite.errors import DataFormatError
+    from ocsop_lite.model.ocsop import build_model
+
+    samples = Path(__file__).resolve().parents[1] / "data_samples" / "semantic_kitti"
+    root = tmp_path / "sk"
+    shutil.copytree(samples, root)
+    cfg = get_config("lite")
+    rendered = sk.read_depth(root / "sequences" / "08" / "depth" / "000000.png")
+    sk.write_depth(root / "sequences" / "08" / "mono" / "000000.png", rendered * 0.5)
+    ds = SemanticKITTIDataset(root, cfg, split=["08"], ext_depth="mono")
+    item = ds[0]
+    assert item["ext_depth"].shape == item["depth"].shape
+    np.testing.assert_allclose(item["ext_depth"].numpy(), item["depth"].numpy() * 0.5, atol=1 / 256)
+    model = build_model(cfg, "IV")
+    model.eval()
+    with torch.no_grad():
+        b = collate([item])
+        a = model(b, stage=1)["ssc_logits"]
+        b2 = dict(b)
+        b2["ext_depth"] = b["depth"]
+        assert not torch.equal(a, model(b2, stage=1)["ssc_logits"])
+    with pytest.raises(DataFormatError, match=r"mono/000000\.png: external depth map not found"):
+        SemanticKITTIDataset(root, cfg, split=["00"], ext_depth="mono")[0]

@@ -13,6 +13,8 @@ def add_arguments(p) -> None:
     p.add_argument("--root", required=True, help="SemanticKITTI root (with sequences/)")
     p.add_argument("--out", required=True, help="prediction root to write")
     p.add_argument("--sequences", nargs="+", default=None, help="sequences to predict (default: all with images)")
+    p.add_argument("--ext-depth", default=None, metavar="FOLDER",
+                   help="setting IV: external depth maps in sequences/SS/FOLDER/NNNNNN.png")
     p.add_argument("--device", default="auto")
     p.add_argument("--no-progress", action="store_true")
 
@@ -34,7 +36,7 @@ def run(args) -> int:
     device = resolve_device(args.device)
     model, cfg, ck = model_from_checkpoint(args.checkpoint, device=device)
     seqs = args.sequences or sorted({s for s, _ in list_frames(root)})
-    ds = SemanticKITTIDataset(root, cfg, split=list(seqs), require_label=False)
+    ds = SemanticKITTIDataset(root, cfg, split=list(seqs), require_label=False, ext_depth=args.ext_depth)
     if len(ds) == 0:
         raise UserError(f"--root {root}: no frames with an image in sequences {seqs}")
     n = write_prediction_tree(model, ds, collate, cfg, args.out, device=device, progress=not args.no_progress)

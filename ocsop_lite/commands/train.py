@@ -22,15 +22,19 @@ def add_arguments(p) -> None:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--ext-depth", default=None, metavar="FOLDER",
+                   help="setting IV: external depth maps in sequences/SS/FOLDER/NNNNNN.png (KITTI depth PNG); "
+                        "default: the rendered depth with noise")
     p.add_argument("--no-progress", action="store_true")
     add_config_arguments(p)
 
 
-def build_datasets(cfg, ssc_root, det_root, split="train"):
+def build_datasets(cfg, ssc_root, det_root, split="train", ext_depth=None):
     """(SSC data set or None, detection data set or None) for a split."""
     from ..data.dataset import KittiObjectDataset, SemanticKITTIDataset
 
-    ssc = SemanticKITTIDataset(ssc_root, cfg, split=split, cache=True) if ssc_root is not None else None
+    ssc = (SemanticKITTIDataset(ssc_root, cfg, split=split, cache=True, ext_depth=ext_depth)
+           if ssc_root is not None else None)
     if det_root is not None:
         det = KittiObjectDataset(det_root, cfg, split=split)
     elif ssc is not None and ssc.has_boxes:
@@ -56,7 +60,7 @@ def run(args) -> int:
         tr = dataclasses.replace(tr, seed=args.seed)
     cfg = dataclasses.replace(cfg, train=tr)
     ssc_root, det_root = resolve_roots(args.data, args.det_data)
-    ssc, det = build_datasets(cfg, ssc_root, det_root)
+    ssc, det = build_datasets(cfg, ssc_root, det_root, ext_depth=args.ext_depth)
     stages = (1, 2, 3) if args.stage == "all" else (int(args.stage),)
 
     rank, world, local = distributed_env()

@@ -12,6 +12,7 @@ Each item is a dict of tensors for the configured preset (``docs/interfaces.md``
     has_depth      ()        bool
     K              (3, 3)    float32   P2[:3, :3] of the full-resolution crop
     T_velo_2_cam   (4, 4)    float32   Tr (SemanticKITTI) or R0_rect @ Tr_velo_to_cam (KITTI object)
+    ext_depth      (H, W)    float32   an external depth map for setting IV (only with ``ext_depth=FOLDER``)
     boxes          (n, 7)    float32   LiDAR [x, y, z, l, w, h, yaw], centre inside the volume (when the root has boxes)
     box_labels     (n,)      int64     index into cfg.det.classes
     meta           dict                root, sequence, frame, image_size (W, H), depth_source
@@ -151,12 +152,7 @@ class _Base(torch.utils.data.Dataset):
         crop, size = load_cropped_image(image_path, self.cfg)
         hw = self.cfg.image.input_hw
         if depth_path is not None and Path(depth_path).exists():
-            full = sk.read_depth(depth_path)
-            ch, cw = self.cfg.image.crop_h, self.cfg.image.crop_w
-            if full.shape[0] < ch or full.shape[1] < cw:
-                raise DataFormatError(depth_path, f"depth map of {full.shape[1]}x{full.shape[0]} is smaller "
-                                                  f"than the {cw}x{ch} crop")
-            full, source = full[:ch, :cw], "png"
+            full, source = self._cropped_depth(depth_path), "png"
         elif velo_path is not None and Path(velo_path).exists():
             full = scan_depth(sk.read_velodyne(velo_path), K, T, self.cfg.image.crop_w, self.cfg.image.crop_h)
             source = "velodyne"
@@ -168,6 +164,15 @@ class _Base(torch.utils.data.Dataset):
                 "K": torch.from_numpy(np.asarray(K, np.float32)),
                 "T_velo_2_cam": torch.from_numpy(np.asarray(T, np.float32))}
         return item, size, source
+
+    def _cropped_depth(self, path) -> np.ndarray:
+        """A KITTI depth PNG, cropped top-left like the image: (crop_h, crop_w) metres, 0 = none."""
+        full = sk.read_depth(path)
+        ch, cw = self.cfg.image.crop_h, self.cfg.image.crop_w
+        if full.shape[0] < ch or full.shape[1] < cw:
+            raise DataFormatError(path, f"depth map of {full.shape[1]}x{full.shape[0]} is smaller "
+                                        f"than the {cw}x{ch} crop")
+        return full[:ch, :cw]
 
     def _boxes(self, label_2_path, T_velo_to_rect):
         if label_2_path is None or not Path(label_2_path).exists():
@@ -189,8 +194,9 @@ class SemanticKITTIDataset(_Base):
     """
 
     def __init__(self, root, cfg: Config, split="train", *, require_label="auto", cache: bool = False,
-                 zshift: bool = False, frames: list[tuple[str, str]] | None = None):
+                 zshift: bool = False, frames: list[tuple[str, str]] | None = None, ext_depth: str | None = None):
         super().__init__(cfg)
+        self.ext_depth = ext_depth      # folder name under sequences/SS/ holding external depth PNGs (setting IV)
         self.root = Path(root)
         self.zshift, self.cache = zshift, cache
         self.sequences = sk.resolve_sequences(self.root, split)
@@ -230,6 +236,14 @@ class SemanticKITTIDataset(_Base):
         t = self.target(i)
         if t is not None:
             item["target"] = torch.from_numpy(t.astype(np.int64))             # (X, Y, Z)
+        if self.ext_depth is not None:
+            # setting IV on real data: any depth map the user provides, as KITTI depth PNGs in
+            # sequences/SS/<ext_depth>/NNNNNN.png (uint16 = metres * 256, 0 = none)
+            path = sk.sequence_dir(self.root, seq) / self.ext_depth / f"{frame}.png"
+            if not path.exists():
+                raise DataFormatError(path, "external depth map not found (expected a KITTI depth PNG, "
+                                            "uint16 = metres * 256)")
+            item["ext_depth"] = torch.from_numpy(min_pool_depth(self._cropped_depth(path), self.cfg.image.input_hw))
         if self.has_boxes:
             item["boxes"], item["box_labels"] = self._boxes(p["label_2"], T)   # R0_rect = I
         item["meta"] = {"root": str(self.root), "sequence": seq, "frame": frame, "image_size": size,
