@@ -51,7 +51,6 @@ def _check_writable(out: Path) -> None:
 
 
 def run(args) -> int:
-    from ..data import synthetic as S
 
     val = args.frames // 5 if args.val_frames is None else args.val_frames
     if args.seed < 0:
