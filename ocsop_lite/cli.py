@@ -25,16 +25,14 @@ COMMANDS = [
 ]
 
 
-def build_parser(available_only: bool = True) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m ocsop_lite", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m ocsop_lite",
+        description="OC-SOP: semantic occupancy prediction from one camera image, with an object-centric "
+                    "detection branch (see README.md). Each command has --help.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module, help_ in COMMANDS:
-        try:
-            mod = importlib.import_module(f"ocsop_lite.commands.{module}")
-        except ModuleNotFoundError as e:
-            if available_only and e.name == f"ocsop_lite.commands.{module}":
-                continue          # not built yet
-            raise
+        mod = importlib.import_module(f"ocsop_lite.commands.{module}")
         p = sub.add_parser(name, help=help_, description=help_)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
