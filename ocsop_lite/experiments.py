@@ -23,10 +23,7 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from .config import Config
-from .errors import UserError
 from .io_utils import atomic_write_text
 
 SETTINGS = ("I", "II", "III", "IV")
@@ -148,7 +145,7 @@ DEMO_TRAIN_FRAMES = 96      # synthetic training frames (sequences 00-07)
 DEMO_VAL_FRAMES = 16        # validation frames (sequence 08)
 
 
-def demo(out_dir, *, cfg: Config, minutes: float = 10.0, device="cpu", seed: int = 0, progress: bool = True,
+def demo(out_dir, *, cfg: Config, device="cpu", seed: int = 0, progress: bool = True,
          frames: int = DEMO_TRAIN_FRAMES, val_frames: int = DEMO_VAL_FRAMES, data_dir=None) -> dict:
     """The main job: data -> settings I (three stages) and III (equal budget) -> report."""
     from .data.dataset import collate

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import random
 import time
 from pathlib import Path
@@ -65,6 +64,11 @@ def resolve_device(name: str = "auto") -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"--device {name}: CUDA is not available on this machine")
     return torch.device(name)
+
+
+def unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    """The bare model inside a DistributedDataParallel wrapper (or the model itself)."""
+    return model.module if hasattr(model, "module") else model
 
 
 def seed_everything(seed: int) -> None:
@@ -97,7 +101,7 @@ def configure_stage(model: torch.nn.Module, stage: int, train_backbone: bool = T
     """Set requires_grad / train-eval modes for a stage; return the parameters to optimise.
 
     ``train_backbone=False`` freezes the backbone (EDD) in stage 2 (cfg.train.stage2_backbone)."""
-    core = model.module if hasattr(model, "module") else model
+    core = unwrap(model)
     model.train()
     for p in core.parameters():
         p.requires_grad_(True)
@@ -114,7 +118,7 @@ def configure_stage(model: torch.nn.Module, stage: int, train_backbone: bool = T
     return params
 
 
-def stage_loss(model, out: dict, batch: dict, cfg: Config, stage: int) -> dict[str, torch.Tensor]:
+def stage_loss(out: dict, batch: dict, cfg: Config, stage: int) -> dict[str, torch.Tensor]:
     """The named, weighted loss terms of one stage (weights from cfg.loss); 'total' is their sum.
 
     Stages 1 and 3: the SSC terms (CE, sem_scal, geo_scal) and the depth term.
@@ -160,7 +164,7 @@ def lr_at(step: int, steps: int, cfg: Config) -> float:
 # --------------------------------------------------------------------------- checkpoints
 def save_checkpoint(path, *, model, optimizer, cfg: Config, setting: str, stage: int, step: int,
                     done: bool, history: list, extra: dict | None = None) -> None:
-    core = model.module if hasattr(model, "module") else model
+    core = unwrap(model)
     state = {
         "format": "ocsop-lite-checkpoint-1",
         "model": core.state_dict(),
@@ -215,7 +219,7 @@ def load_into(model: torch.nn.Module, ck: dict, cfg: Config, path="checkpoint") 
              if any(d.startswith(s) for s in STRUCTURAL)]
     if diffs:
         raise TrainingError(f"{path}: checkpoint was trained with another config: " + "; ".join(diffs))
-    core = model.module if hasattr(model, "module") else model
+    core = unwrap(model)
     try:
         core.load_state_dict(ck["model"])
     except RuntimeError as e:
@@ -303,7 +307,7 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
     from tqdm.auto import tqdm
 
     out_dir = Path(out_dir)
-    core = model.module if hasattr(model, "module") else model
+    core = unwrap(model)
     params = configure_stage(core, stage, train_backbone=cfg.train.stage2_backbone)
     if wrap is not None:
         model = wrap(core)
@@ -331,7 +335,7 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
             batch = move_batch(batch, device)
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
                 out = model(batch, stage=stage)
-                terms = stage_loss(model, out, batch, cfg, stage)
+                terms = stage_loss(out, batch, cfg, stage)
             loss = terms["total"]
             if not torch.isfinite(loss):
                 bad = {k: float(v.detach()) for k, v in terms.items()}
