@@ -234,6 +234,7 @@ class TrainConfig:
     bf16: bool | None = None         # autocast: None = bf16 on CUDA, float32 on CPU; True = bf16 (CPU needs AMX/AVX-512-BF16)
     compile: bool = False            # torch.compile the model for training (measured: does not pay within a CPU demo)
     stream_reuse: int = 1            # a streamed scene is used this many times (1: a new scene at every step)
+    flip: float = 0.5                # probability of a left-right flip of a training frame (data/augment.py; MonoScene's 0.5)
 
 
 @dataclass(frozen=True)
@@ -358,6 +359,8 @@ def validate(cfg: Config) -> None:
         raise ValueError(f"fusion.dim={cfg.fusion.dim} must be positive and divisible by fusion.heads={cfg.fusion.heads}")
     if cfg.det.pos_radius >= cfg.det.neg_radius:
         raise ValueError("det.pos_radius must be below det.neg_radius")
+    if not 0.0 <= cfg.train.flip <= 1.0:
+        raise ValueError(f"train.flip={cfg.train.flip} must be a probability in [0, 1]")
     if not 0.0 <= cfg.fusion.gt_mix_prob <= 1.0:
         raise ValueError(f"fusion.gt_mix_prob={cfg.fusion.gt_mix_prob} must be in [0, 1]")
     if len(cfg.fusion.gt_jitter) != 4 or any(v < 0 for v in cfg.fusion.gt_jitter):

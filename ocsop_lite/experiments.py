@@ -431,6 +431,56 @@ def ablation_json(cfg: Config, results: dict, *, arms, wall: float, command: str
     })
 
 
+MERGE_SAME = ("preset", "lite_grid", "official_grid", "arms", "steps", "lr_rule", "train_data", "train_frames",
+              "val_frames", "choices")
+
+
+def merge_ablations(run_dirs, out_dir) -> dict:
+    """Combine the ``ablation.json`` of finished runs over disjoint seeds (for example one process
+    per seed, ``--first-seed``) into ``OUT/ablation.json`` and ``OUT/table2.md``. The runs must
+    agree on everything but the seeds (``MERGE_SAME``); the merged wall time is the longest
+    run's (they ran side by side), and every run's command and wall time are kept."""
+    from .report import ablation_markdown
+
+    docs = []
+    for d in run_dirs:
+        path = Path(d) / "ablation.json"
+        if not path.exists():
+            raise UserError(f"--merge {d}: no ablation.json there")
+        doc = json.loads(path.read_text())
+        if not doc.get("complete", False):
+            raise UserError(f"{path}: this run has not finished every seed (complete: false)")
+        docs.append((path, doc))
+    first_path, first = docs[0]
+    seen: dict[int, Path] = {}
+    for path, doc in docs:
+        for k in MERGE_SAME:
+            if doc.get(k) != first.get(k):
+                raise UserError(f"{path}: {k} differs from {first_path} ({doc.get(k)!r} vs {first.get(k)!r})")
+        for s in doc["seeds"]:
+            if s in seen:
+                raise UserError(f"{path}: seed {s} is also in {seen[s]}")
+            seen[s] = path
+    order = sorted(range(len(docs)), key=lambda i: min(docs[i][1]["seeds"]))
+    docs = [docs[i] for i in order]
+    merged = {k: first[k] for k in MERGE_SAME}
+    merged.update({
+        "command": " ; ".join(doc["command"] for _, doc in docs) + " ; python -m ocsop_lite ablation --merge ...",
+        "wall_seconds": max(doc["wall_seconds"] for _, doc in docs),
+        "runs": [{"command": doc["command"], "seeds": doc["seeds"], "wall_seconds": doc["wall_seconds"]}
+                 for _, doc in docs],
+        "complete": True,
+        "seeds": [s for _, doc in docs for s in doc["seeds"]],
+        "stage1": [r for _, doc in docs for r in doc["stage1"]],
+        "records": {a: [r for _, doc in docs for r in doc["records"].get(a, [])] for a in first["arms"]},
+    })
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "ablation.json", json.dumps(merged, indent=1))
+    atomic_write_text(out_dir / "table2.md", ablation_markdown(merged))
+    return merged
+
+
 # --------------------------------------------------------------------------- demo
 DEMO_TRAIN_FRAMES = 96      # synthetic training frames (sequences 00-07)
 DEMO_VAL_FRAMES = 16        # validation frames (sequence 08)
@@ -495,5 +545,5 @@ def demo(out_dir, *, cfg: Config, device="cpu", seed: int = 0, progress: bool = 
     return {"metrics": metrics, "timings": timings, "report": str(out_dir / "report.md")}
 
 
-__all__ = ["ARMS", "DEMO_ARMS", "SETTINGS", "LR_RULE", "run_seed", "ablation", "demo", "datasets", "ensure_data",
+__all__ = ["ARMS", "DEMO_ARMS", "SETTINGS", "LR_RULE", "run_seed", "ablation", "merge_ablations", "demo", "datasets", "ensure_data",
            "training_sets", "stream_available", "weights_sha256", "arm_steps", "setting_steps", "flat_record"]

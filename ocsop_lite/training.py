@@ -49,12 +49,14 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
 from .checkpoint import load_checkpoint, load_into, restore_rng, save_checkpoint
 from .config import Config
 from .config import setting as setting_spec
+from .data.augment import augment_batch
 from .errors import UserError
 from .runtime import autocast, move_batch, resolve_device, seed_everything, unwrap
 
@@ -275,6 +277,8 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
     if start < steps:
         for step, batch in batches(dataset, cfg.train.batch_size, cfg.train.seed, order_stage or stage, start,
                                    collate, rank, world, cfg.train.num_workers):
+            if cfg.train.flip:                # image, voxels and boxes mirrored together (data/augment.py)
+                batch = augment_batch(batch, cfg, np.random.default_rng([cfg.train.seed, order_stage or stage, step]))
             batch = move_batch(batch, device)
             with autocast(device, cfg.train.bf16):
                 out = fwd(batch, stage=stage)
