@@ -191,14 +191,14 @@ def _fmt(v):
 PAPER_COLUMNS = {"I (paper)": "I", "II (paper)": "II", "III (paper)": "III", "IV (paper)": "IV"}
 
 
-def _grid_names(doc: dict) -> tuple[str, str]:
+def grid_names(doc: dict) -> tuple[str, str]:
     g = doc.get("lite_grid") or {}
     dims = "x".join(str(d) for d in g.get("dims", ())) or "preset"
     lite = f"lite grid {dims} ({g.get('voxel_size', float('nan')):.1f} m, labels downsampled)"
     return lite, "official grid 256x256x32 (0.2 m, predict -> evaluate)"
 
 
-def _blocks(records: dict, grid: str, part: str = "all") -> dict:
+def grid_blocks(records: dict, grid: str, part: str = "all") -> dict:
     """{arm: [block per seed]} of one grid ("lite" / "official") from flat records; arms without it left out."""
     out = {}
     for arm, runs in records.items():
@@ -208,7 +208,7 @@ def _blocks(records: dict, grid: str, part: str = "all") -> dict:
     return out
 
 
-def _chain_rows(doc: dict) -> dict:
+def chain_rows(doc: dict) -> dict:
     """Rows of ``report_tables.table_chain`` from the flat records of the JSON document."""
     rows = {}
     if doc.get("stage1"):
@@ -233,14 +233,14 @@ def _chain_rows(doc: dict) -> dict:
 DIAGNOSTIC_ARMS = ("I (no fusion)", "I (GT boxes)")
 
 
-def _verdicts(doc: dict) -> tuple[list[str], dict]:
+def order_verdicts(doc: dict) -> tuple[list[str], dict]:
     """The paper's order on mIoU_obj at both grids, with III = III (=SSC) and III = III (=total)."""
     from .report_tables import order_verdict
 
-    lite_name, off_name = _grid_names(doc)
+    lite_name, off_name = grid_names(doc)
     lines, out = [], {}
     for grid, gname in (("official", off_name), ("lite", lite_name)):
-        blocks = _blocks(doc["records"], grid)
+        blocks = grid_blocks(doc["records"], grid)
         for third in ("III (=SSC)", "III (=total)"):
             order = tuple(a for a in ("I", "II", third, "IV") if a in blocks)     # the arms that ran
             if third not in order or len(order) < 2:
@@ -257,11 +257,11 @@ def report_sections(doc: dict) -> list[str]:
     official grid with the paper beside it, Table II at the lite grid, the chain."""
     from .report_tables import PAPER_TABLE_II, table_ablation, table_chain, table_grids
 
-    lite_name, off_name = _grid_names(doc)
+    lite_name, off_name = grid_names(doc)
     recs = doc["records"]
-    lite_all, off_all = _blocks(recs, "lite"), _blocks(recs, "official")
+    lite_all, off_all = grid_blocks(recs, "lite"), grid_blocks(recs, "official")
     lines = ["## The paper's order (I > II > III > IV on mIoU_obj, the arms that ran)", ""]
-    verdict_lines, _ = _verdicts(doc)
+    verdict_lines, _ = order_verdicts(doc)
     lines += verdict_lines or ["Not enough arms to compare.", ""]
     lines += ["## Both grids side by side", "",
               table_grids(lite_all, off_all, lite_grid=lite_name, official_grid=off_name), ""]
@@ -273,7 +273,7 @@ def report_sections(doc: dict) -> list[str]:
                                  "figures"), ""]
     if lite_all:
         lines += [f"## Table II, {lite_name}", "", table_ablation(lite_all, grid=lite_name), ""]
-    lines += ["## The chain, link by link", "", table_chain(_chain_rows(doc), lite_grid=lite_name,
+    lines += ["## The chain, link by link", "", table_chain(chain_rows(doc), lite_grid=lite_name,
                                                             official_grid=off_name), ""]
     return lines
 
@@ -308,7 +308,7 @@ def write_report(out_dir, records: dict, cfg, *, data_info: dict, figures: list[
     doc = {"preset": cfg.preset, "lite_grid": {"dims": list(cfg.grid.dims), "voxel_size": cfg.grid.voxel_size},
            "stage1": [flat["stage1"]] if "stage1" in flat else [],
            "records": {a: [r] for a, r in flat.items() if a != "stage1"}}
-    lite_name, off_name = _grid_names(doc)
+    lite_name, off_name = grid_names(doc)
     lines = ["# OC-SOP demo report", ""]
     lines += [f"Preset `{cfg.preset}`: output grid {cfg.grid.dims} of {cfg.grid.voxel_size:.1f} m voxels, "
               f"input image {cfg.image.input_hw[1]}x{cfg.image.input_hw[0]}, seed {cfg.train.seed}.",

@@ -296,7 +296,7 @@ def table_chain(rows: dict, *, lite_grid: str = "lite", official_grid: str = "of
                  "IV its external depth at the input size. Candidate recall: ground-truth centres within 1 m of a "
                  "top-K heatmap peak; Car BEV AP|R40 at IoU 0.5, after NMS; both from the model as it is after "
                  "stage 2 and after stage 3. Class IoUs in percent, whole volume, at the "
-                 f"{lite_grid} grid and the {official_grid} grid. Fusion on / bypassed / fed ground-truth boxes: "
+                 f"{lite_grid} and the {official_grid}. Fusion on / bypassed / fed ground-truth boxes: "
                  "rows I, I (no fusion), I (GT boxes).")
     return "\n".join(lines) + "\n"
 
