@@ -40,6 +40,11 @@ We chose, because the paper is silent:
     and the loss history; ``--resume`` continues from ``last.pt`` to the same weights an
     uninterrupted run reaches (tests/test_training.py).
   * A non-finite loss stops the run with the step number; the last good checkpoint stays.
+  * Augmentation (the paper names none): MonoScene's left-right flip with probability
+    ``cfg.train.flip`` (0.5) of every training frame, applied to the batch before the
+    forward (``data/augment.py``: image, depth, labels, projection and boxes mirrored
+    together); the draw depends only on (seed, data-order stage, step), so a resumed run and
+    two arms that share a data order flip the same frames.
 """
 from __future__ import annotations
 

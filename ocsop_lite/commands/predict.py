@@ -3,7 +3,9 @@
 Writes ``OUT/sequences/SS/predictions/NNNNNN.label`` (uint16 raw ids, learning_map_inv
 applied, 256x256x32) for every frame with an image under ROOT (or the ``--sequences``
 named): a valid benchmark submission. Images of any real KITTI size are cropped to
-1220x370 top-left first.
+1220x370 top-left first. The model's conv -> BatchNorm pairs are folded into single convs
+first (``model/fold.py``; the same outputs to float rounding, tests/test_fast_kernels.py);
+``--no-fold`` keeps them.
 """
 from __future__ import annotations
 
@@ -18,6 +20,8 @@ def add_arguments(p) -> None:
     p.add_argument("--ext-depth", default=None, metavar="FOLDER",
                    help="setting IV: external depth maps in sequences/SS/FOLDER/NNNNNN.png")
     p.add_argument("--device", default="auto")
+    p.add_argument("--no-fold", action="store_true",
+                   help="keep the BatchNorms (default: folded into their convolutions, model/fold.py; same outputs)")
     add_threads_argument(p)
     p.add_argument("--no-progress", action="store_true")
 
@@ -32,7 +36,11 @@ def run(args) -> int:
     from ..runtime import resolve_device
     from ..checkpoint import model_from_checkpoint
 
+    from ..model.fold import fold_batchnorm
+
     model, cfg, ck = model_from_checkpoint(args.checkpoint, device="cpu")   # refused before anything else
+    if not args.no_fold:
+        model = fold_batchnorm(model)             # eval mode: conv -> BN pairs become one conv (same function)
     root = Path(args.root)
     if (root / "semantic_kitti" / "sequences").is_dir():
         root = root / "semantic_kitti"
