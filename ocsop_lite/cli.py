@@ -48,6 +48,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     threads.apply_wait_policy()                   # before torch is imported (libgomp reads it once)
+    try:
+        allocator = threads.tune_allocator()      # freed activation blocks are reused, not unmapped
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
@@ -56,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if hasattr(args, "threads"):
             try:
-                args.thread_policy = threads.configure(args.threads)
+                args.thread_policy = dict(threads.configure(args.threads), allocator=allocator)
             except ValueError as e:
                 raise UserError(str(e)) from None
         return int(args._run(args) or 0)

@@ -15,10 +15,18 @@ The policy (we chose it from that measurement; the paper has nothing to say here
     CPUs that are free when the run starts (``free_cpus``: CPUs this process may use minus the
     other runnable tasks, from ``/proc/loadavg``), at least 1.
 
+The allocator (``tune_allocator``, measured in docs/benchmarks.md, "Allocator"): glibc hands every
+block above its mmap threshold (dynamic, from 128 KiB) to the kernel and back on free, so each lite
+forward maps, zero-fills and unmaps its 2-21 MiB activations again. ``OCSOP_MALLOC=reuse`` (the
+default) raises the threshold to glibc's maximum (32 MiB on 64-bit) and the trim threshold to
+1 GiB, so freed blocks are reused; ``OCSOP_MALLOC=glibc`` leaves glibc's settings alone. Other C
+libraries: nothing changes.
+
 Standard library only: it must be importable before torch.
 """
 from __future__ import annotations
 
+import ctypes
 import os
 
 WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
@@ -75,3 +83,28 @@ def configure(requested: int | None = None) -> dict:
     torch.set_num_threads(n)
     return {"threads": torch.get_num_threads(), "source": source,
             "wait_policy": os.environ.get(WAIT_POLICY_ENV, "")}
+
+
+MALLOC_ENV = "OCSOP_MALLOC"
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3          # glibc's mallopt parameter numbers (malloc.h)
+MMAP_THRESHOLD_MAX = 4 * 1024 * 1024 * ctypes.sizeof(ctypes.c_long)   # glibc's DEFAULT_MMAP_THRESHOLD_MAX
+TRIM_THRESHOLD = 1 << 30
+
+
+def tune_allocator(mode: str | None = None) -> str:
+    """Apply the allocator policy (module docstring); returns what is in force, for logs and JSON.
+    ``mode``: "reuse" or "glibc" (default: ``OCSOP_MALLOC``, else "reuse")."""
+    mode = (mode or os.environ.get(MALLOC_ENV, "") or "reuse").strip().lower()
+    if mode == "glibc":
+        return "glibc defaults (OCSOP_MALLOC=glibc)"
+    if mode != "reuse":
+        raise ValueError(f"{MALLOC_ENV}={mode!r}: expected 'reuse' or 'glibc'")
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return "unchanged (not glibc)"
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    if mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX) != 1 or mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) != 1:
+        return "unchanged (mallopt refused)"
+    return f"reuse (mmap threshold {MMAP_THRESHOLD_MAX >> 20} MiB, trim threshold {TRIM_THRESHOLD >> 20} MiB)"
+

@@ -43,3 +43,33 @@ def test_cli_refuses_zero_threads():
     r = subprocess.run([sys.executable, "-m", "ocsop_lite", "predict", "--threads", "0", "--checkpoint", "x.pt",
                         "--root", ".", "--out", "p"], capture_output=True, text=True, cwd=REPO)
     assert r.returncode == 2 and r.stderr.strip() == "error: --threads must be >= 1, got 0"
+
+
+_HEAP_PROBE = r"""
+import ctypes, sys
+from ocsop_lite import threads
+print(threads.tune_allocator(sys.argv[1]))
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+addr = libc.malloc(16 << 20)                        # 16 MiB: above glibc's default mmap threshold
+heap = [l.split()[0] for l in open("/proc/self/maps") if l.rstrip().endswith("[heap]")]
+lo, hi = (int(x, 16) for x in heap[0].split("-")) if heap else (0, 0)
+print("heap" if lo <= addr < hi else "mmap")
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt and /proc/self/maps")
+def test_allocator_policy_moves_large_blocks_to_the_reused_heap():
+    """glibc's default maps a 16 MiB block on its own (unmapped again on free); with the
+    policy it comes from the heap, where freed blocks are reused."""
+    out = {}
+    for mode in ("glibc", "reuse"):
+        r = subprocess.run([sys.executable, "-c", _HEAP_PROBE, mode], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[mode] = r.stdout.split()
+    assert out["glibc"][-1] == "mmap" and out["glibc"][0] == "glibc"
+    assert out["reuse"][-1] == "heap" and out["reuse"][0] == "reuse"
+    with pytest.raises(ValueError, match="OCSOP_MALLOC"):
+        from ocsop_lite import threads
+        threads.tune_allocator("jemalloc")

@@ -19,6 +19,7 @@ import time
 import torch
 
 from ..config import SCENE_SIZE, get_config
+from ..threads import tune_allocator
 from .measure import (count_flops, count_work, cpu_name, machine_ceilings, peak_mem, process_peak_rss_mb,
                       profile_top, set_default_warmup, time_ms)
 from .references import nms_python_loop, shapely_iou, shapely_iou_vectorised
@@ -400,7 +401,8 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
     res: dict = {"preset": preset, "device": str(dev), "quick": quick, "heavy": heavy,
                  "threads": torch.get_num_threads(), "torch": torch.__version__,
                  "thread_policy": {"wait_policy": os.environ.get("OMP_WAIT_POLICY", "(libgomp default: spin)"),
-                                   "omp_num_threads": os.environ.get("OMP_NUM_THREADS")},
+                                   "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+                                   "allocator": tune_allocator()},
                  "load_before": list(os.getloadavg()), "reps": reps}
     res["machine"] = {"cpu": cpu_name(), "cores": os.cpu_count(), "platform": platform.platform()}
     if dev.type == "cuda":
