@@ -233,6 +233,18 @@ def chain_rows(doc: dict) -> dict:
 DIAGNOSTIC_ARMS = ("I (no fusion)", "I (GT boxes)")
 
 
+def paired_values(records: dict, grid: str) -> dict:
+    """{arm: {"miou_obj" | "miou_bg" | "miou" | "car": per-seed list}} of one grid, every arm's
+    list in the seed order of the records; arms without that grid left out."""
+    out = {}
+    for arm, blocks in grid_blocks(records, grid).items():
+        order = sorted(range(len(blocks)), key=lambda i: records[arm][i].get("seed", i))
+        bs = [blocks[i] for i in order]
+        out[arm] = {"miou_obj": [b.get("miou_obj") for b in bs], "miou_bg": [b.get("miou_bg") for b in bs],
+                    "miou": [b.get("miou") for b in bs], "car": [b["per_class"].get("car") for b in bs]}
+    return out
+
+
 def order_verdicts(doc: dict) -> tuple[list[str], dict]:
     """The paper's order on mIoU_obj at both grids, with III = III (=SSC) and III = III (=total)."""
     from .report_tables import order_verdict
@@ -263,6 +275,12 @@ def report_sections(doc: dict) -> list[str]:
     lines = ["## The paper's order (I > II > III > IV on mIoU_obj, the arms that ran)", ""]
     verdict_lines, _ = order_verdicts(doc)
     lines += verdict_lines or ["Not enough arms to compare.", ""]
+    from .report_tables import table_paired
+
+    for grid, gname in (("official", off_name), ("lite", lite_name)):
+        vals = paired_values(recs, grid)
+        if vals:
+            lines += [f"## Paired differences, {gname}", "", table_paired(vals, grid=gname), ""]
     lines += ["## Both grids side by side", "",
               table_grids(lite_all, off_all, lite_grid=lite_name, official_grid=off_name), ""]
     if off_all:

@@ -266,6 +266,61 @@ def order_verdict(values: dict, order=PAPER_ORDER, *, key: str = "mIoU_obj", dig
                                                     "steps": steps}
 
 
+PAIRS = (("I", "III (=SSC)", "the object branch at equal SSC steps"),
+         ("I", "I (no fusion)", "the fusion, on the same trained model"),
+         ("I", "II", "deformable attention against concatenation"),
+         ("I (GT boxes)", "I", "what perfect boxes would add"),
+         ("III (=total)", "I", "I's detection steps spent on SSC instead"),
+         ("IV", "III (=total)", "external depth against the learned one, equal budget"))
+
+
+def paired_difference(a: list, b: list) -> dict:
+    """Per-seed differences a[s] - b[s] of two arms that share each seed's stage 1: their mean,
+    sample std and a verdict. The differences, not the arms, carry the seed's noise once:
+    a difference holds when its mean exceeds its own std over seeds and every seed has the
+    same sign; with one seed there is no spread and nothing is a result."""
+    pairs = [(float(x), float(y)) for x, y in zip(a, b) if not (_isnan(x) or _isnan(y))]
+    d = np.array([x - y for x, y in pairs], dtype=np.float64)
+    if d.size == 0:
+        return {"n_seeds": 0, "status": "not measured"}
+    mean = float(d.mean())
+    std = float(d.std(ddof=1)) if d.size > 1 else float("nan")
+    if math.isnan(std):
+        status = "one seed: no spread, not a result"
+    elif abs(mean) > std and (np.all(d > 0) or np.all(d < 0)):
+        status = "a result" + (" (positive)" if mean > 0 else " (negative)")
+    else:
+        status = "smaller than its spread: not a result"
+    return {"n_seeds": int(d.size), "per_seed": d.tolist(), "mean": mean, "std": std, "status": status}
+
+
+def table_paired(values: dict, *, pairs=PAIRS, keys=("miou_obj", "miou_bg", "miou", "car"), digits: int = 2,
+                 grid: str = "official") -> str:
+    """Paired differences between arms (``paired_difference``), one row per pair that ran.
+    ``values``: {arm: {key: per-seed list, in one seed order}}."""
+    label = {"miou": "mIoU", "miou_obj": "mIoU_obj", "miou_bg": "mIoU_bg", "car": "car IoU"}
+    head = ["a - b", "what it measures"] + [label.get(k, k) for k in keys]
+    lines = [_row(head), _row(["---", "---"] + ["---:"] * len(keys))]
+    for a, b, what in pairs:
+        if a not in values or b not in values:
+            continue
+        cells = [f"{a} - {b}", what]
+        for k in keys:
+            r = paired_difference(values[a][k], values[b][k])
+            if r["n_seeds"] == 0:
+                cells.append("-")
+                continue
+            sd = "" if math.isnan(r["std"]) else f" ± {r['std']:.{digits}f}"
+            mark = "**" if r["status"].startswith("a result") else ""
+            cells.append(f"{mark}{r['mean']:+.{digits}f}{sd}{mark}")
+        lines.append(_row(cells))
+    lines.append("")
+    lines.append(f"Grid: {grid}. Percent points, mean ± sample std over seeds of the per-seed difference (the arms of "
+                 "a seed share its stage 1, its training scenes and its flips, so the seed's noise largely cancels). "
+                 "Bold: a result (the mean exceeds its std and every seed has the same sign).")
+    return "\n".join(lines) + "\n"
+
+
 CHAIN_COLUMNS = (
     ("depth AbsRel", "depth_absrel", 3),
     ("cand. recall after st. 2", "recall_s2", 3),

@@ -295,3 +295,24 @@ def test_ablation_cli_records_the_command(tmp_path):
     assert "official" not in doc["records"]["III (=SSC)"][0]
     assert "## Table II, lite grid" in r.stdout
     assert np.isfinite(doc["wall_seconds"])
+
+
+def test_paired_difference_against_hand_cases():
+    from ocsop_lite.report_tables import paired_difference, table_paired
+
+    r = paired_difference([1.0, 2.0, 3.0], [0.8, 1.9, 2.7])          # differences 0.2, 0.1, 0.3
+    assert r["per_seed"] == pytest.approx([0.2, 0.1, 0.3])
+    assert r["mean"] == pytest.approx(0.2) and r["std"] == pytest.approx(0.1)
+    assert r["status"] == "a result (positive)"
+    # a large mean with one seed of the other sign is not a result; nor a mean within its std
+    assert paired_difference([1.0, 1.0, 1.0], [0.0, 0.0, 1.1])["status"].startswith("smaller")
+    assert paired_difference([1.0, 2.0], [1.1, 1.0])["status"].startswith("smaller")   # 0.45 ± 0.78
+    assert paired_difference([1.0], [0.0])["status"].startswith("one seed")
+    assert paired_difference([float("nan")], [1.0])["status"] == "not measured"
+    # the paired test sees what the arms' own spreads hide: b = a - 0.1 on every seed
+    a = [5.0, 7.0, 9.0]
+    assert paired_difference(a, [x - 0.1 for x in a])["status"] == "a result (positive)"
+    text = table_paired({"I": {"miou_obj": a, "miou_bg": a, "miou": a, "car": a},
+                         "III (=SSC)": {"miou_obj": [4.9, 6.9, 8.9], "miou_bg": a, "miou": a, "car": a}})
+    row = next(l for l in text.splitlines() if l.startswith("| I - III (=SSC)"))
+    assert "**+0.10 ± 0.00**" in row and "+0.00 ± 0.00" in row
