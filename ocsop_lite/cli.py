@@ -61,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if hasattr(args, "threads"):
             try:
-                args.thread_policy = dict(threads.configure(args.threads), allocator=allocator)
+                lite = getattr(args, "preset", None) == "lite" and args.command != "bench"   # bench: every free CPU
+                args.thread_policy = dict(threads.configure(args.threads, threads.LITE_THREADS if lite else None),
+                                          allocator=allocator)
             except ValueError as e:
                 raise UserError(str(e)) from None
         return int(args._run(args) or 0)

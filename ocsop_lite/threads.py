@@ -13,7 +13,13 @@ The policy (we chose it from that measurement; the paper has nothing to say here
     A value the user set is never overwritten.
   * The intra-op thread count: ``--threads N`` or ``OMP_NUM_THREADS`` when given, else the
     CPUs that are free when the run starts (``free_cpus``: CPUs this process may use minus the
-    other runnable tasks, from ``/proc/loadavg``), at least 1.
+    other runnable tasks, from ``/proc/loadavg``), at least 1, and for the ``lite`` preset at
+    most ``LITE_THREADS`` = 1 (the CLI passes ``cap``): measured on the quiet 2-core machine
+    (docs/benchmarks.md, "Threads for lite"), 30 stage-1 steps of ``train`` took 19.8 s as a
+    whole process with 1 thread and 25.8 s with 2 (ratio 0.77, 0.76-0.79 over 4 pairs), a lite
+    forward 130 against 204 ms: the lite convolutions (4-96 channels, batch 1) are too narrow
+    for a second thread to pay for its synchronisation, and the demo's stream worker gets the
+    other core. ``full`` keeps every free CPU.
 
 The allocator (``tune_allocator``, measured in docs/benchmarks.md, "Allocator"): glibc hands every
 block above its mmap threshold (dynamic, from 128 KiB) to the kernel and back on free, so each lite
@@ -62,8 +68,12 @@ def apply_wait_policy(policy: str = "PASSIVE") -> str:
     return os.environ.setdefault(WAIT_POLICY_ENV, policy)
 
 
-def choose_threads(requested: int | None = None) -> tuple[int, str]:
-    """(thread count, where it came from): ``requested`` > ``OMP_NUM_THREADS`` > free CPUs."""
+LITE_THREADS = 1     # the lite preset's default cap (module docstring: measured)
+
+
+def choose_threads(requested: int | None = None, cap: int | None = None) -> tuple[int, str]:
+    """(thread count, where it came from): ``requested`` > ``OMP_NUM_THREADS`` > free CPUs,
+    the last at most ``cap`` when given (the lite preset's ``LITE_THREADS``)."""
     if requested is not None:
         if int(requested) < 1:
             raise ValueError(f"--threads must be >= 1, got {requested}")
@@ -71,15 +81,19 @@ def choose_threads(requested: int | None = None) -> tuple[int, str]:
     env = os.environ.get("OMP_NUM_THREADS", "").strip()
     if env.isdigit() and int(env) >= 1:
         return int(env), "OMP_NUM_THREADS"
-    return free_cpus(), f"free CPUs ({usable_cpus()} usable, {runnable_others()} other runnable tasks)"
+    n = free_cpus()
+    source = f"free CPUs ({usable_cpus()} usable, {runnable_others()} other runnable tasks)"
+    if cap is not None and n > cap:
+        return max(1, int(cap)), source + f", at most {cap} for the lite preset"
+    return n, source
 
 
-def configure(requested: int | None = None) -> dict:
+def configure(requested: int | None = None, cap: int | None = None) -> dict:
     """Apply the policy to torch (imported here); returns what was chosen, for logs and JSON."""
     apply_wait_policy()
     import torch
 
-    n, source = choose_threads(requested)
+    n, source = choose_threads(requested, cap)
     torch.set_num_threads(n)
     return {"threads": torch.get_num_threads(), "source": source,
             "wait_policy": os.environ.get(WAIT_POLICY_ENV, "")}

@@ -25,6 +25,19 @@ def test_precedence(monkeypatch):
         T.choose_threads(0)
 
 
+def test_lite_cap_applies_to_the_free_cpu_default_only(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(T, "free_cpus", lambda: 4)
+    assert T.choose_threads(None)[0] == 4
+    n, source = T.choose_threads(None, cap=T.LITE_THREADS)
+    assert n == T.LITE_THREADS == 1 and "at most 1 for the lite preset" in source
+    monkeypatch.setattr(T, "free_cpus", lambda: 1)
+    assert T.choose_threads(None, cap=2) == (1, T.choose_threads(None)[1])     # below the cap: unchanged
+    assert T.choose_threads(3, cap=1) == (3, "--threads")                       # the user's count wins
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    assert T.choose_threads(None, cap=1) == (2, "OMP_NUM_THREADS")
+
+
 def test_free_cpus_counts_other_runnable_tasks(monkeypatch):
     monkeypatch.setattr(T, "usable_cpus", lambda: 4)
     for others, free in ((None, 4), (0, 4), (1, 3), (3, 1), (9, 1)):
