@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import classes
+from . import classes, geometry
 from .config import CROP_H, CROP_W, FULL_DIMS, FULL_VOXEL_SIZE, VOXEL_ORIGIN
 
 
@@ -31,9 +31,7 @@ def point_check(pred_256: np.ndarray, points: np.ndarray, point_labels: np.ndarr
     points (N, 3) LiDAR metres; point_labels (N,) learning ids (255 = ignored)."""
     idx = np.floor((points - np.asarray(VOXEL_ORIGIN)) / FULL_VOXEL_SIZE).astype(np.int64)   # (N, 3)
     inside = np.all((idx >= 0) & (idx < np.asarray(FULL_DIMS)), axis=1)
-    cam = (T[:3, :3] @ points.T + T[:3, 3:4]).T                                              # (N, 3)
-    z = cam[:, 2]
-    uv = (K @ cam.T).T[:, :2] / np.maximum(z[:, None], 1e-6)
+    uv, z = geometry.project_points(points, T, K)                                            # (N, 2), (N,)
     fov = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < CROP_W) & (uv[:, 1] >= 0) & (uv[:, 1] < CROP_H)
     keep = inside & fov & (point_labels != classes.IGNORE) & (point_labels != 0)
     pred = pred_256[idx[keep, 0], idx[keep, 1], idx[keep, 2]]
@@ -79,9 +77,7 @@ def check_frame(checkpoint, root, sequence: str, frame: str) -> dict:
     velo, labels = s / "velodyne" / f"{frame}.bin", s / "labels" / f"{frame}.label"
     if velo.is_file() and labels.is_file():
         pts = sk.read_velodyne(velo)[:, :3]
-        raw = (np.fromfile(labels, dtype="<u4") & 0xFFFF).astype(np.uint16)
-        if len(raw) != len(pts):
-            raise ValueError(f"{labels}: {len(raw)} labels for {len(pts)} points")
+        raw = sk.read_point_labels(labels, n_points=len(pts))          # one uint32 per point, or a clear error
         res["points"] = point_check(pred_256, pts, classes.to_learning(raw), K, T)
     return res
 

@@ -398,11 +398,12 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
     if heavy:
         notes.append("full preset on a CPU: one call per figure (no warm-up), no per-part training steps, "
                      "grid scaling at scales 4 and 2 only")
+    allocator = tune_allocator()          # the CLI applied it already; again for an in-process call (idempotent)
     res: dict = {"preset": preset, "device": str(dev), "quick": quick, "heavy": heavy,
                  "threads": torch.get_num_threads(), "torch": torch.__version__,
                  "thread_policy": {"wait_policy": os.environ.get("OMP_WAIT_POLICY", "(libgomp default: spin)"),
                                    "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-                                   "allocator": tune_allocator()},
+                                   "allocator": allocator},
                  "load_before": list(os.getloadavg()), "reps": reps}
     res["machine"] = {"cpu": cpu_name(), "cores": os.cpu_count(), "platform": platform.platform()}
     if dev.type == "cuda":
