@@ -14,7 +14,7 @@ it doubles the distinct scenes the detector sees at no cost and it is exact:
 * LiDAR boxes (x, y, z, l, w, h, yaw) mirror to (x, -y, z, l, w, h, -yaw).
 
 The projection of the flipped frame (``proj_uv``, ``proj_depth``, ``fov_mask``,
-``fov_mask_out``) is recomputed from (K', T') with ``dataset.projection``, the function that made
+``fov_mask_out``) is recomputed from (K', T') with ``dataset.cached_projection``, the function that made
 the original's, so everything downstream (lifting, pseudo-LiDAR of setting IV, depth
 supervision, the fusion's box projection) sees one consistent frame; tests/test_augment.py
 checks the projections, the lifted features and the box corners against the mirrored originals.
@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..config import Config
+from .dataset import cached_projection
 
 # item keys and how the flip treats them
 _IMAGE_KEYS = ("img", "depth", "ext_depth")               # (..., H, W): reverse W
@@ -67,20 +68,6 @@ def flip_boxes(boxes: torch.Tensor) -> torch.Tensor:
     return out
 
 
-_PROJ_CACHE: dict[bytes, dict[str, torch.Tensor]] = {}
-
-
-def _projection(K: np.ndarray, T: np.ndarray, cfg: Config) -> dict[str, torch.Tensor]:
-    from .dataset import projection
-
-    key = (K.tobytes() + T.tobytes() + repr((cfg.grid, cfg.image)).encode())
-    if key not in _PROJ_CACHE:
-        if len(_PROJ_CACHE) > 64:                         # a few calibrations per data set
-            _PROJ_CACHE.clear()
-        _PROJ_CACHE[key] = projection(K, T, cfg)
-    return _PROJ_CACHE[key]
-
-
 def flip_item(item: dict, cfg: Config) -> dict:
     """One frame (a data set item, unbatched) mirrored left-right; a new dict, the input untouched.
     Flipping twice gives the original back (tensors bit-exact, K and T to rounding)."""
@@ -102,7 +89,7 @@ def flip_item(item: dict, cfg: Config) -> dict:
     for k in _VOXEL_KEYS:
         if k in item:
             out[k] = torch.flip(item[k], dims=(-2,))                               # (X, Y, Z): Y reversed
-    out.update({k: v for k, v in _projection(K2, T2, cfg).items() if k in item})
+    out.update({k: v for k, v in cached_projection(K2, T2, cfg).items() if k in item})
     for k in _KEPT_KEYS:
         if k in item:
             out[k] = item[k]

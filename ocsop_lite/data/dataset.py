@@ -96,6 +96,23 @@ def projection(K: np.ndarray, T: np.ndarray, cfg: Config) -> dict[str, torch.Ten
             "fov_mask_out": torch.from_numpy(fov_out)}                       # (X, Y, Z)
 
 
+_PROJECTIONS: dict[tuple, dict[str, torch.Tensor]] = {}
+
+
+def cached_projection(K: np.ndarray, T: np.ndarray, cfg: Config) -> dict[str, torch.Tensor]:
+    """``projection`` computed once per calibration and process: a data set has a few
+    calibrations (the flip augmentation adds their mirrors, the stream its cameras). The
+    tensors are shared between items; ``collate`` stacks copies."""
+    K = np.ascontiguousarray(K, np.float64)
+    T = np.ascontiguousarray(T, np.float64)
+    key = (K.tobytes(), T.tobytes(), cfg.grid, cfg.image)
+    if key not in _PROJECTIONS:
+        if len(_PROJECTIONS) >= 64:
+            _PROJECTIONS.clear()
+        _PROJECTIONS[key] = projection(K, T, cfg)
+    return _PROJECTIONS[key]
+
+
 def scan_depth(points: np.ndarray, K: np.ndarray, T: np.ndarray, width: int, height: int) -> np.ndarray:
     """Velodyne points (N, 3+) -> sparse z-depth (height, width) float32: the nearest point per pixel."""
     uv, z = geometry.project_points(points[:, :3], T, K)
@@ -140,13 +157,9 @@ class _Base(torch.utils.data.Dataset):
 
     def __init__(self, cfg: Config):
         self.cfg = cfg
-        self._proj_cache: dict[bytes, dict[str, torch.Tensor]] = {}
 
     def _projection(self, K: np.ndarray, T: np.ndarray) -> dict[str, torch.Tensor]:
-        key = np.ascontiguousarray(K, np.float64).tobytes() + np.ascontiguousarray(T, np.float64).tobytes()
-        if key not in self._proj_cache:
-            self._proj_cache[key] = projection(K, T, self.cfg)
-        return self._proj_cache[key]
+        return cached_projection(K, T, self.cfg)
 
     def _common(self, image_path, K, T, depth_path, velo_path):
         crop, size = load_cropped_image(image_path, self.cfg)
