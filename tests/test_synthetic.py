@@ -563,6 +563,107 @@ def test_culled_cast_equals_brute_force():
     assert (la[1] >= 0).sum() > 50
 
 
+def _cast_pair_by_pair(origin, dirs, prims, rects, ground_z, normals=True):
+    """The reference: every (primitive, rectangle) pair in turn, strict <, as cast's contract says."""
+    H, W, _ = dirs.shape
+    o = np.asarray(origin, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(dirs[..., 2] < 0, (ground_z - o[2]) / dirs[..., 2], np.inf).astype(np.float32)
+    t[t * np.linalg.norm(dirs, axis=-1) > 400.0] = np.inf
+    pid = np.where(np.isfinite(t), -2, -1).astype(np.int32)
+    nrm = np.zeros((H, W, 3), np.float32)
+    nrm[..., 2] = 1.0
+    A = prims.A.astype(np.float32)
+    Oloc = np.einsum("pij,pj->pi", prims.A, o[None] - prims.centre)
+    masks = []
+    for n in range(len(prims)):
+        for (r0, r1, c0, c1) in rects[n]:
+            if r1 <= r0 or c1 <= c0:
+                continue
+            tt, nl = R.intersect(int(prims.kind[n]), Oloc[n].astype(np.float32), dirs[r0:r1, c0:c1].reshape(-1, 3) @ A[n].T)
+            tt = tt.reshape(r1 - r0, c1 - c0)
+            masks.append((n, r0, c0, np.isfinite(tt)))
+            for i in range(r1 - r0):
+                for j in range(c1 - c0):
+                    if tt[i, j] < t[r0 + i, c0 + j]:
+                        t[r0 + i, c0 + j] = tt[i, j]
+                        pid[r0 + i, c0 + j] = n
+                        nw = nl.reshape(r1 - r0, c1 - c0, 3)[i, j][None] @ A[n]
+                        nrm[r0 + i, c0 + j] = nw / (np.linalg.norm(nw) + 1e-12)
+    return t, pid, nrm, masks
+
+
+@pytest.mark.parametrize("big", [0, 150, 10 ** 9])
+def test_batched_cast_equals_pair_by_pair(monkeypatch, big):
+    """cast batches the small pairs per shape kind and tests the big ones in turn: bit for bit
+    the pair-by-pair result, ties included (every primitive twice: equal hits, earliest wins)."""
+    monkeypatch.setattr(R, "BIG_PAIR", big)
+    rng = np.random.default_rng(7)
+    one = _random_prims(rng, 14)
+    P = SH.PrimList()
+    for _ in range(2):
+        for n in range(len(one)):
+            P.add(int(one.kind[n]), one.centre[n], one.half[n], int(one.cls[n]), (0.5, 0.5, 0.5), R=one.R[n],
+                  inst=int(one.inst[n]))
+    prims = P.finish()
+    cam = S.CAMERAS["08"]
+    P2 = cam.P2.copy()
+    P2[:2] *= 0.06                                                           # a 74 x 22 image
+    W, H = 74, 22
+    origin, dirs, _ = R.camera_rays(P2, cam.Tr, W, H)
+    # the copies get an extra big rectangle over the first copies' small ones: ties across the
+    # pairs tested in turn and the batched ones
+    rects = [[tuple(r)] + ([(0, H, 0, W)] if n >= len(one) else []) for n, r in
+             enumerate(R.camera_rects(prims, P2, cam.Tr, W, H))]
+    t, pid, nrm, sil = R.cast(origin, dirs, prims, rects, SH.GROUND_Z, silhouettes=True)
+    rt, rpid, rnrm, masks = _cast_pair_by_pair(origin, dirs, prims, rects, SH.GROUND_Z)
+    assert np.array_equal(t, rt) and np.array_equal(pid, rpid)
+    np.testing.assert_allclose(nrm, rnrm, atol=1e-6)                         # a 1-row product may round otherwise
+    assert (pid >= len(one)).sum() == 0 and (pid >= 0).sum() > 100          # ties went to the first copy
+    ref = {}
+    for n, r0, c0, m in masks:
+        if prims.inst[n] >= 0:
+            R._add_silhouette(ref, int(prims.inst[n]), r0, c0, m)
+    assert ref.keys() == sil.keys()
+    assert all(ref[k][:2] == sil[k][:2] and np.array_equal(ref[k][2], sil[k][2]) for k in ref)
+    t2, pid2, _, _ = R.cast(origin, dirs, prims, rects, SH.GROUND_Z, normals=False)
+    assert np.array_equal(t2, rt) and np.array_equal(pid2, rpid)
+
+
+def test_projected_rects_match_per_primitive_reference():
+    rng = np.random.default_rng(3)
+    prims = _random_prims(rng, 40)
+    P = SH.PrimList()
+    for n in range(len(prims)):                                              # some behind, some across the camera plane
+        c = prims.centre[n] - np.array([rng.choice([0.0, 12.0, 40.0]), 0.0, 0.0])
+        P.add(int(prims.kind[n]), c, prims.half[n] * 2, int(prims.cls[n]), (0.5, 0.5, 0.5), R=prims.R[n])
+    prims = P.finish()
+    cam = S.CAMERAS["08"]
+    W, H = 306, 92
+    P2 = cam.P2.copy()
+    P2[:2] *= 0.25
+    M, near = P2 @ cam.Tr, 0.05
+    got = R.projected_rects(prims, M, W, H, near)
+    corners = R._prim_corners(prims)
+    kinds = set()
+    for n in range(len(prims)):
+        h = corners[n] @ M[:, :3].T + M[:, 3]
+        pts = [h[k] for k in range(8) if h[k, 2] > near]
+        for a, b in R._CUBE_EDGES:                                           # the cube cut at w = near
+            if (h[a, 2] - near) * (h[b, 2] - near) < 0:
+                pts.append(h[a] + (near - h[a, 2]) / (h[b, 2] - h[a, 2]) * (h[b] - h[a]))
+        kinds.add(len(pts) == 8 and (h[:, 2] > near).all() or (0 if not pts else 1))
+        want = (0, 0, 0, 0)
+        if pts:
+            uv = np.array([p[:2] / p[2] for p in pts])
+            c0, c1 = min(max(math.floor(uv[:, 0].min()), 0), W), min(max(math.ceil(uv[:, 0].max()) + 1, 0), W)
+            r0, r1 = min(max(math.floor(uv[:, 1].min()), 0), H), min(max(math.ceil(uv[:, 1].max()) + 1, 0), H)
+            if c1 > c0 and r1 > r0:
+                want = (r0, r1, c0, c1)
+        assert tuple(got[n]) == want, n
+    assert kinds == {True, 0, 1}                                             # in front, behind and crossing all met
+
+
 def test_voxelise_matches_per_voxel_loop():
     """Labels against a per-voxel loop: the ground surface (the street plane, tilted in the LiDAR
     frame so that it crosses layers, + the kerb where raised) owns the voxel that holds it in each

@@ -39,6 +39,7 @@ LIDAR_COLS = 1024
 LIDAR_EL = np.deg2rad(np.linspace(2.0, -24.8, LIDAR_ROWS))     # (64,) row 0 = top beam
 LIDAR_MAX_RANGE = 80.0
 LIDAR_EL_STEP = float(LIDAR_EL[0] - LIDAR_EL[1])
+EL0 = float(LIDAR_EL[0])
 
 _UNIT_CUBE = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
 _CUBE_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]   # 12 edges
@@ -91,27 +92,32 @@ def projected_rects(prims, M, width, height, near=0.05) -> np.ndarray:
     """``camera_rects`` for the (3, 4) projection M (LiDAR frame -> homogeneous pixels)."""
     corners = _prim_corners(prims)                                       # (P, 8, 3)
     hom = corners @ M[:, :3].T + M[:, 3]                                 # (P, 8, 3)
-    out = np.zeros((len(prims), 4), dtype=np.int64)
-    w = hom[..., 2]
-    for n in range(len(prims)):
+    w = hom[..., 2]                                                      # (P, 8) depths
+    lo = np.full((len(prims), 2), np.inf)
+    hi = np.full((len(prims), 2), -np.inf)
+    front = (w > near).all(axis=1)                                       # wholly in front: project the corners
+    uv = hom[front, :, :2] / hom[front, :, 2:3]                          # (F, 8, 2)
+    lo[front], hi[front] = uv.min(axis=1), uv.max(axis=1)
+    for n in np.flatnonzero(~front & (w > near).any(axis=1)):           # crossing w = near: clip the cube
         h = hom[n]
-        if (w[n] <= near).all():
-            continue
-        if (w[n] <= near).any():                                         # clip the cube at w = near
-            pts = [h[k] for k in range(8) if h[k, 2] > near]
-            for a, b in _CUBE_EDGES:
-                wa, wb = h[a, 2], h[b, 2]
-                if (wa - near) * (wb - near) < 0:
-                    f = (near - wa) / (wb - wa)
-                    pts.append(h[a] + f * (h[b] - h[a]))
-            h = np.array(pts)
-        uv = h[:, :2] / h[:, 2:3]
-        c0 = int(np.clip(np.floor(uv[:, 0].min()), 0, width))
-        c1 = int(np.clip(np.ceil(uv[:, 0].max()) + 1, 0, width))
-        r0 = int(np.clip(np.floor(uv[:, 1].min()), 0, height))
-        r1 = int(np.clip(np.ceil(uv[:, 1].max()) + 1, 0, height))
-        if c1 > c0 and r1 > r0:
-            out[n] = (r0, r1, c0, c1)
+        pts = [h[k] for k in range(8) if h[k, 2] > near]
+        for a, b in _CUBE_EDGES:
+            wa, wb = h[a, 2], h[b, 2]
+            if (wa - near) * (wb - near) < 0:
+                f = (near - wa) / (wb - wa)
+                pts.append(h[a] + f * (h[b] - h[a]))
+        h = np.array(pts)
+        uvn = h[:, :2] / h[:, 2:3]
+        lo[n], hi[n] = uvn.min(axis=0), uvn.max(axis=0)
+    seen = np.isfinite(lo[:, 0])                                         # behind the camera: no rectangle
+    with np.errstate(invalid="ignore"):
+        c0 = np.clip(np.floor(lo[:, 0]), 0, width)
+        c1 = np.clip(np.ceil(hi[:, 0]) + 1, 0, width)
+        r0 = np.clip(np.floor(lo[:, 1]), 0, height)
+        r1 = np.clip(np.ceil(hi[:, 1]) + 1, 0, height)
+    out = np.zeros((len(prims), 4), dtype=np.int64)
+    ok = seen & (c1 > c0) & (r1 > r0)
+    out[ok] = np.stack([r0, r1, c0, c1], axis=1)[ok].astype(np.int64)
     return out
 
 
@@ -156,11 +162,11 @@ def lidar_rects(prims, viewpoint, n_cols: int = LIDAR_COLS) -> list[list[tuple[i
     azimuth seam) that can see it, from its world AABB: azimuths of the footprint corners,
     elevations bounded with the nearest / farthest horizontal distance (conservative)."""
     lo, hi = prims.aabb()
-    vx, vy, vz = viewpoint
+    vx, vy, vz = (float(v) for v in viewpoint)
     out = []
-    for n in range(len(prims)):
-        x0, y0, z0 = lo[n] - (vx, vy, vz)
-        x1, y1, z1 = hi[n] - (vx, vy, vz)
+    for (lx, ly, lz), (hx, hy, hz) in zip(lo.tolist(), hi.tolist()):            # python floats: scalar maths
+        x0, y0, z0 = lx - vx, ly - vy, lz - vz
+        x1, y1, z1 = hx - vx, hy - vy, hz - vz
         dx = max(x0, 0.0, -x1)
         dy = max(y0, 0.0, -y1)
         rmin = math.hypot(dx, dy)
@@ -170,8 +176,8 @@ def lidar_rects(prims, viewpoint, n_cols: int = LIDAR_COLS) -> list[list[tuple[i
             continue
         el_hi = math.atan2(z1, rmin if z1 > 0 else rmax)
         el_lo = math.atan2(z0, rmin if z0 < 0 else rmax)
-        r0 = int(np.clip(math.floor((LIDAR_EL[0] - el_hi) / LIDAR_EL_STEP), 0, LIDAR_ROWS))
-        r1 = int(np.clip(math.ceil((LIDAR_EL[0] - el_lo) / LIDAR_EL_STEP) + 1, 0, LIDAR_ROWS))
+        r0 = min(max(math.floor((EL0 - el_hi) / LIDAR_EL_STEP), 0), LIDAR_ROWS)
+        r1 = min(max(math.ceil((EL0 - el_lo) / LIDAR_EL_STEP) + 1, 0), LIDAR_ROWS)
         if r1 <= r0:
             out.append([])
             continue
@@ -229,18 +235,118 @@ def intersect(kind: int, O: np.ndarray, D: np.ndarray):
                 nrm[cap, :2] = 0.0
                 nrm[cap, 2] = np.broadcast_to(zc, t.shape)[cap]
             return t, nrm
-        a = (D * D).sum(axis=1)                                          # ellipsoid: unit sphere
-        if O.ndim == 1:
-            b = D @ O
-            c = float(O @ O) - 1.0
-        else:
-            b = (D * O).sum(axis=1)
-            c = (O * O).sum(axis=1) - 1.0
+        if O.ndim == 1:                                                  # ellipsoid: unit sphere
+            return _sphere(O, D, D @ O, float(O @ O) - 1.0)
+        return _sphere(O, D, (D * O).sum(axis=1), (O * O).sum(axis=1) - 1.0)
+
+
+def _sphere(O, D, b, c):
+    """``intersect`` for the unit sphere, given b = D . O and c = |O|^2 - 1 (per ray or one)."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        a = (D * D).sum(axis=1)
         disc = b * b - a * c
         t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
         hit = (disc >= 0) & (t > 0)
         t = np.where(hit, t, np.inf)
         return t, O + t[:, None] * D
+
+
+def _hits_of_pairs(prims, O32, ray_parts, dir_parts, pair_prim):
+    """Intersections of (primitive, rays) pairs, one batched ``intersect`` per shape kind.
+
+    Pair i tests rays ``ray_parts[i]`` (k_i,) with local directions ``dir_parts[i]`` (k_i, 3)
+    against primitive ``pair_prim[i]`` whose local ray origin is ``O32[pair_prim[i]]`` (float32).
+    Returns one (ray, pair, t, local normal) tuple per kind: (m,), (m,) pair index, (m,) float32,
+    (m, 3), the kind's pairs' rays concatenated in pair order.  Bit for bit what ``intersect``
+    gives pair by pair: every operation is elementwise, except the sphere's D . O, which stays
+    one product per pair (a matrix-vector product rounds differently from an elementwise sum)."""
+    pair_prim = np.asarray(pair_prim, np.int64)
+    pair_kind = prims.kind[pair_prim]
+    out = []
+    for k in np.unique(pair_kind):
+        pairs = np.flatnonzero(pair_kind == k)                                    # this kind's pairs, in order
+        sizes = np.array([len(ray_parts[i]) for i in pairs], np.int64)
+        ray = np.concatenate([ray_parts[i] for i in pairs])                       # (m,)
+        D = np.concatenate([dir_parts[i] for i in pairs])                         # (m, 3) local directions
+        pair = np.repeat(pairs, sizes)                                            # (m,)
+        O = np.repeat(O32[pair_prim[pairs]], sizes, axis=0)                       # (m, 3) per-ray origins
+        if k == 2:
+            b = np.concatenate([dir_parts[i] @ O32[pair_prim[i]] for i in pairs])
+            c = np.array([float(O32[p] @ O32[p]) - 1.0 for p in pair_prim[pairs]]).astype(np.float32)
+            t, nl = _sphere(O, D, b, np.repeat(c, sizes))
+        else:
+            t, nl = intersect(int(k), O, D)
+        out.append((ray, pair, t, nl))
+    return out
+
+
+BIG_PAIR = 4096     # rays: a (primitive, rays) pair this large is tested on its own (batching it only copies)
+
+
+def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: bool = False):
+    """Update t (n,), pid (n,), nrm (n, 3) (or None) in place with the nearest hit of each ray
+    over the (primitive, rays) pairs: pair i tests rays ``rays[i]`` with local directions
+    ``local[i]`` against primitive ``pair_prim[i]``.  The result is that of testing the pairs
+    in turn with a strict ``<`` (the nearest hit wins, the earliest pair on a tie, the value
+    already in ``t``, the ground, over an equal hit), computed as: the pairs of more than
+    BIG_PAIR rays in turn, the many small ones (culled screen rectangles, LiDAR column spans)
+    batched per shape kind (``_hits_of_pairs``), then the lexicographic (t, pair) minimum of the
+    two.  World normal = A^T n, unit.  ``masks``: also return each pair's hit mask (its rays)."""
+    pair_prim = np.asarray(pair_prim, np.int64)
+    cur = np.full(len(t), -1, np.int64)                                           # winning pair (-1: ground / none)
+    seen = [None] * len(rays) if masks else None
+    small = []
+    for i, n in enumerate(pair_prim):
+        if len(rays[i]) <= BIG_PAIR:
+            small.append(i)
+            continue
+        tt, nl = intersect(int(prims.kind[n]), O32[n], local[i])
+        if masks:
+            seen[i] = np.isfinite(tt)
+        ray = rays[i]
+        win = tt < t[ray]
+        if not win.any():
+            continue
+        w = ray[win]
+        t[w] = tt[win]
+        pid[w] = n
+        cur[w] = i
+        if nrm is not None:
+            nw = nl[win] @ A[n]                                                   # (k, 3) A^T n
+            nw /= np.linalg.norm(nw, axis=1, keepdims=True) + 1e-12
+            nrm[w] = nw
+    if not small:
+        return seen
+    small = np.asarray(small, np.int64)
+    hits = _hits_of_pairs(prims, O32, [rays[i] for i in small], [local[i] for i in small], pair_prim[small])
+    tmin = np.full(len(t), np.inf, np.float32)
+    for ray, _, tt, _ in hits:
+        np.minimum.at(tmin, ray, tt)
+    best = [np.flatnonzero(tt == tmin[ray]) for ray, _, tt, _ in hits]            # at the small pairs' minimum
+    first = np.full(len(t), np.iinfo(np.int64).max)
+    for (ray, pair, _, _), w in zip(hits, best):
+        np.minimum.at(first, ray[w], small[pair[w]])                              # its earliest pair
+    for ray, pair, tt, nl in hits:
+        if masks:
+            starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
+            for s0, s1 in zip(starts, np.r_[starts[1:], len(pair)]):
+                seen[small[pair[s0]]] = np.isfinite(tt[s0:s1])
+    for (ray, pair, tt, nl), w in zip(hits, best):
+        gp = small[pair[w]]
+        rw = ray[w]
+        w = w[(gp == first[rw]) & ((tt[w] < t[rw]) | ((tt[w] == t[rw]) & (gp < cur[rw])))]
+        rw, pw = ray[w], pair_prim[small[pair[w]]]
+        t[rw] = tt[w]
+        pid[rw] = pw
+        if nrm is None or not len(w):
+            continue
+        order = np.argsort(pw, kind="stable")
+        bounds = np.flatnonzero(np.diff(pw[order])) + 1
+        for g in np.split(order, bounds):                                         # one primitive's winners
+            nw = nl[w[g]] @ A[pw[g[0]]]                                           # (k, 3) A^T n
+            nw /= np.linalg.norm(nw, axis=1, keepdims=True) + 1e-12
+            nrm[rw[g]] = nw
+    return seen
 
 
 def cast(origin, dirs, prims, rects, ground_z: float, *, normals: bool = True, max_dist: float = 400.0,
@@ -266,26 +372,25 @@ def cast(origin, dirs, prims, rects, ground_z: float, *, normals: bool = True, m
         nrm[..., 2] = 1.0
     A = prims.A.astype(np.float32)                                                  # (P, 3, 3)
     Oloc = np.einsum("pij,pj->pi", prims.A, o[None] - prims.centre)                 # (P, 3) float64
-    sil = {}
+    O32 = Oloc.astype(np.float32)
+    rays, local, pair_prim, pair_rect = [], [], [], []
     for n in range(len(prims)):
         for (r0, r1, c0, c1) in rects[n]:
             if r1 <= r0 or c1 <= c0:
                 continue
-            D = dirs[r0:r1, c0:c1].reshape(-1, 3) @ A[n].T                          # (h*w, 3) local dirs
-            tt, nl = intersect(int(prims.kind[n]), Oloc[n].astype(np.float32), D)
-            tt = tt.reshape(r1 - r0, c1 - c0)                                       # (h, w)
-            if silhouettes and prims.inst[n] >= 0:
-                _add_silhouette(sil, int(prims.inst[n]), r0, c0, np.isfinite(tt))
-            sub = t[r0:r1, c0:c1]
-            win = tt < sub
-            if not win.any():
-                continue
-            sub[win] = tt[win]
-            pid[r0:r1, c0:c1][win] = n
-            if normals:
-                nw = nl.reshape(r1 - r0, c1 - c0, 3)[win] @ A[n]                    # (k, 3) A^T n
-                nw /= np.linalg.norm(nw, axis=1, keepdims=True) + 1e-12
-                nrm[r0:r1, c0:c1][win] = nw
+            rays.append((np.arange(r0, r1)[:, None] * W + np.arange(c0, c1)[None]).reshape(-1))   # (h*w,) flat ids
+            local.append(dirs[r0:r1, c0:c1].reshape(-1, 3) @ A[n].T)                 # (h*w, 3) local dirs
+            pair_prim.append(n)
+            pair_rect.append((r0, r1, c0, c1))
+    sil = {}
+    if not rays:
+        return t, pid, nrm, sil
+    seen = _nearest_hits(t.reshape(-1), pid.reshape(-1), nrm.reshape(-1, 3) if normals else None, prims, A, O32,
+                         rays, local, pair_prim, masks=silhouettes)
+    if silhouettes:
+        for i, (n, (r0, r1, c0, c1)) in enumerate(zip(pair_prim, pair_rect)):
+            if prims.inst[n] >= 0:
+                _add_silhouette(sil, int(prims.inst[n]), r0, c0, seen[i].reshape(r1 - r0, c1 - c0))
     return t, pid, nrm, sil
 
 

@@ -257,15 +257,16 @@ def sensor_rects(prims, viewpoint, rows: int = SENSOR_ROWS, cols: int = SENSOR_C
     bounds (conservative); an empty list where ``keep`` (P,) is False or it is out of range."""
     lo, hi = prims.aabb()
     vx, vy, vz = (float(v) for v in viewpoint)
-    t0 = SENSOR_TAN[0]
-    step = (SENSOR_TAN[0] - SENSOR_TAN[1]) / (rows - 1)
+    t0 = float(SENSOR_TAN[0])
+    step = float((SENSOR_TAN[0] - SENSOR_TAN[1]) / (rows - 1))
+    keep = [True] * len(prims) if keep is None else np.asarray(keep, bool).tolist()
     out = []
-    for n in range(len(prims)):
-        if keep is not None and not keep[n]:
+    for (lx, ly, lz), (hx, hy, hz), k in zip(lo.tolist(), hi.tolist(), keep):     # python floats: scalar maths
+        if not k:
             out.append([])
             continue
-        x0, y0, z0 = lo[n, 0] - vx, lo[n, 1] - vy, lo[n, 2] - vz
-        x1, y1, z1 = hi[n, 0] - vx, hi[n, 1] - vy, hi[n, 2] - vz
+        x0, y0, z0 = lx - vx, ly - vy, lz - vz
+        x1, y1, z1 = hx - vx, hy - vy, hz - vz
         rmin = math.hypot(max(x0, 0.0, -x1), max(y0, 0.0, -y1))
         rmax = max(math.hypot(x, y) for x in (x0, x1) for y in (y0, y1))
         if rmin > SENSOR_RANGE:
@@ -277,8 +278,8 @@ def sensor_rects(prims, viewpoint, rows: int = SENSOR_ROWS, cols: int = SENSOR_C
         else:
             tan_hi = z1 / (rmin if z1 > 0 else rmax)
             tan_lo = z0 / (rmin if z0 < 0 else rmax)
-        r0 = int(np.clip(math.floor((t0 - tan_hi) / step), 0, rows)) if math.isfinite(tan_hi) else 0
-        r1 = int(np.clip(math.ceil((t0 - tan_lo) / step) + 1, 0, rows)) if math.isfinite(tan_lo) else rows
+        r0 = min(max(math.floor((t0 - tan_hi) / step), 0), rows) if math.isfinite(tan_hi) else 0
+        r1 = min(max(math.ceil((t0 - tan_lo) / step) + 1, 0), rows) if math.isfinite(tan_lo) else rows
         if r1 <= r0:
             out.append([])
             continue
