@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if hasattr(args, "threads"):
             try:
-                lite = getattr(args, "preset", None) == "lite" and args.command != "bench"   # bench: every free CPU
+                lite = getattr(args, "preset", None) == "lite"     # bench too: it measures what training runs
                 args.thread_policy = dict(threads.configure(args.threads, threads.LITE_THREADS if lite else None),
                                           allocator=allocator)
             except ValueError as e:

@@ -19,7 +19,8 @@ The policy (we chose it from that measurement; the paper has nothing to say here
     whole process with 1 thread and 25.8 s with 2 (ratio 0.77, 0.76-0.79 over 4 pairs), a lite
     forward 130 against 204 ms: the lite convolutions (4-96 channels, batch 1) are too narrow
     for a second thread to pay for its synchronisation, and the demo's stream worker gets the
-    other core. ``full`` keeps every free CPU.
+    other core. ``full`` keeps every free CPU.  ``bench --preset lite`` follows the same rule
+    (it measures what a lite run gets; its ``full`` block uses the full preset's count).
 
 The allocator (``tune_allocator``, measured in docs/benchmarks.md, "Allocator"): glibc hands every
 block above its mmap threshold (dynamic, from 128 KiB) to the kernel and back on free, so each lite

@@ -86,3 +86,15 @@ def test_allocator_policy_moves_large_blocks_to_the_reused_heap():
     with pytest.raises(ValueError, match="OCSOP_MALLOC"):
         from ocsop_lite import threads
         threads.tune_allocator("jemalloc")
+
+
+def test_cli_caps_every_lite_command_bench_included(monkeypatch):
+    """bench measures what a lite run gets: the lite cap reaches it as it reaches train."""
+    from ocsop_lite.cli import main
+
+    seen = []
+    real = T.configure
+    monkeypatch.setattr(T, "configure", lambda req=None, cap=None: seen.append(cap) or real(req, cap))
+    for argv in (["bench", "--preset", "lite", "--reps", "0"], ["bench", "--preset", "full", "--reps", "0"]):
+        assert main(argv) == 2                                            # refused after the policy was applied
+    assert seen == [T.LITE_THREADS, None]

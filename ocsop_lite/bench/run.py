@@ -19,7 +19,7 @@ import time
 import torch
 
 from ..config import SCENE_SIZE, get_config
-from ..threads import tune_allocator
+from ..threads import choose_threads, tune_allocator
 from .measure import (count_flops, count_work, cpu_name, machine_ceilings, peak_mem, process_peak_rss_mb,
                       profile_top, set_default_warmup, time_ms)
 from .references import nms_python_loop, shapely_iou, shapely_iou_vectorised
@@ -475,8 +475,17 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
                        "image_hw": list(cfg.image.input_hw),
                        "note": "this run's own figures (preset full): forward_ms.total and train_stage_ms.stage3"}
     else:
-        log("full preset forward")
-        res["full"] = full_section(dev, autocast)
+        # the full preset as a full run would use the CPU: --threads, else every free CPU (the lite
+        # cap is the lite preset's, threads.py); the lite figures above keep the lite count
+        lite_threads = torch.get_num_threads()
+        if dev.type == "cpu":
+            torch.set_num_threads(choose_threads(threads)[0])
+        log(f"full preset forward ({torch.get_num_threads()} threads)")
+        try:
+            res["full"] = full_section(dev, autocast)
+            res["full"]["threads"] = torch.get_num_threads()
+        finally:
+            torch.set_num_threads(lite_threads)
     for key in ("synthetic_frame_ms", "synthetic_frame_parts_ms", "synthetic_frame_lite_ms", "synthetic_frame_lite_parts_ms"):
         res[key] = None
     if quick:

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from .workload import STAGES
 
-# the issue's targets (2 CPU cores, lite, batch 1) and those of other issues, in ms unless noted
+# the targets of the issues (2 CPU cores, lite, batch 1), in ms unless noted: issue 8's first
+# ones, then issue 13's sharper ones ("speed: twice the learning per CPU-second") and issue 12's
+# streamed frame
 TARGETS = {
     "forward_total_ms": 150.0,
     "train_step_total_ms": 500.0,
@@ -22,6 +24,10 @@ TARGETS = {
     "rotated_iou_1000x1000_ms": 100.0,
     "deformable_attention_speedup": 50.0,      # at least, vs its loop reference
     "synthetic_frame_ms": 1000.0,              # one full-resolution synthetic frame
+    "issue13_forward_total_ms": 40.0,
+    "issue13_train_step_total_ms": 125.0,      # stage-3 step
+    "issue13_full_forward_ms": 10000.0,
+    "issue12_lite_frame_per_step": 1.0,        # a streamed lite frame costs at most one stage-3 step of the same run
 }
 
 
@@ -55,6 +61,12 @@ def target_verdicts(res: dict) -> list:
     add("vectorised deformable attention speed-up vs loop", res["ratios"]["speedup"].get("deformable_attention_vs_loop_reference"),
         TARGETS["deformable_attention_speedup"], higher_is_better=True, unit="x")
     add("one full-resolution synthetic frame (ms)", res.get("synthetic_frame_ms"), TARGETS["synthetic_frame_ms"])
+    add("issue 13: whole forward, 20 boxes (ms)", f["total"], TARGETS["issue13_forward_total_ms"])
+    add("issue 13: stage-3 training step (ms)", t["total"], TARGETS["issue13_train_step_total_ms"])
+    add("issue 13: full preset forward (ms)", full.get("forward_ms"), TARGETS["issue13_full_forward_ms"])
+    lite_frame = res.get("synthetic_frame_lite_ms")
+    add("issue 12: streamed lite frame / stage-3 step", lite_frame / t["total"] if lite_frame else None,
+        TARGETS["issue12_lite_frame_per_step"], unit="ratio")
     return out
 
 

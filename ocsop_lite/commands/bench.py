@@ -53,6 +53,7 @@ def run(args) -> int:
     res = run_benchmark(preset=args.preset, device=args.device, quick=args.quick, skip_full=args.skip_full,
                         reps=args.reps, threads=args.threads, bf16=args.bf16,
                         log=lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True))
+    res["thread_policy"]["chosen"] = getattr(args, "thread_policy", None)    # the CLI's choice and its source
     for line in summary_lines(res):
         print(line)
     if args.json:
