@@ -8,8 +8,14 @@ ellipsoid under an affine map q = A (p - c)) and the ground plane z = GROUND_Z:
   image or a LiDAR range image).  Each primitive is tested only against the rays of its
   screen-space rectangle (``camera_rects`` / ``lidar_rects``, conservative bounds), so a frame
   costs a few hundred small batched numpy operations instead of a march through the grid
-  (which costs ~10 s a frame, design note).  ``cast_list`` does the same for a list of rays
-  (the supersampling rays), culled through ``RayBins``.
+  (which costs ~10 s a frame, design note).  The LiDAR and the drive's sensor give thousands of
+  small (primitive, column span) pairs: ``cast`` tests those in one ``intersect`` per shape
+  kind and resolves the nearest hit with the same tie rule as testing them in turn
+  (``_nearest_hits``; bit for bit the same frames, tested), which took the drive's visibility
+  from 0.31 to 0.23 s a lite frame; pairs above BIG_PAIR rays (a camera's rectangles) are
+  still tested in turn, where batching only copies.  ``cast_list`` does the same for a list of
+  rays (the supersampling rays), culled through ``RayBins``, one primitive at a time (a few
+  hundred calls: batching them measured slower).
 * ``occluded_towards``: shadow rays, any hit, from many origins along one direction (towards
   the sun; straight up for the sky), binned by their position across that direction;
   ``ray_meets`` is the exact any-hit test (intersections of slab / cylinder / sphere

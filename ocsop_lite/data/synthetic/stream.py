@@ -57,11 +57,13 @@ How one item is made, and how it differs from the same scene written and read ba
 
 We chose: one item per frame, no augmentation (the world itself is the randomness); the
 val split stays on disk (written by ``make-data``), only training streams.  Cost (CPU seconds
-per lite item, 128 x 128 x 16 grid, shared 2-core machine at load ~2.7, indicative): 0.72, of
-which the camera (``render_camera``: casting, shadows, shading) 0.38 and the drive's visibility
-0.18 (supersample 1: 0.53 in all); a lite stage-1 step took 0.47 there.  So
-``training.batches`` generates in DataLoader workers (cfg.train.num_workers), and ``reuse``
-trades fresh scenes for speed where a frame costs more than a step.
+per lite item, 128 x 128 x 16 grid, quiet 2-core machine, one thread, medians of 8-12 frames):
+0.74-0.84 a frame, of which the camera (``render_camera``: casting, shadows, shading) 0.39-0.42
+(its edge supersampling alone about 0.2) and the drive's visibility 0.23 (0.31 before ``cast``
+batched its small pairs); a lite stage-3 step takes 0.45-0.51 on the same machine, so a frame
+costs 1.6-1.9 steps.  So ``training.batches`` generates in DataLoader workers
+(cfg.train.num_workers), and ``reuse`` trades fresh scenes for speed where a frame costs more
+than a step.
 """
 from __future__ import annotations
 
