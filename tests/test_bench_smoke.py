@@ -160,3 +160,14 @@ def test_probe_records_every_part_and_leaves_nothing_behind(workload):
     assert set(bd) == set(bench.STAGES) and all(v > 0 for v in bd.values())
     for obj, attr in (p for parts in w.parts().values() for p in parts):
         assert attr not in vars(obj), attr                     # the wrappers are gone
+
+
+def test_pipeline_benchmark_times_real_training_steps():
+    """bench.pipeline's child trains through training.train_stage (loading and augmentation in
+    the step); its figures are gaps between steps. Nothing about their size is asserted."""
+    from ocsop_lite.bench import pipeline
+
+    r = pipeline._child("disk", 6)
+    assert r["mode"] == "disk" and r["steps"] == 6 and r["threads"] >= 1
+    assert 0 < r["median_ms"] <= r["max_ms"] and r["mean_ms"] > 0
+    assert pipeline.main(["--steps", "3"]) == 2                               # too few steps to drop the warm-up

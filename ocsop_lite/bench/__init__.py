@@ -9,7 +9,10 @@ Files: ``measure.py`` (the one timer, FLOP / byte counting, peak memory, machine
 ``workload.py`` (the model, its batch, the fixed box candidates, the probe that times the
 model's parts inside its own forward), ``references.py`` (the slow, obvious alternatives,
 and the shapely rotated-box IoU the tests use), ``run.py`` (``run_benchmark`` and its
-sections), ``tables.py`` (targets, verdicts, summary, Markdown).
+sections), ``tables.py`` (targets, verdicts, summary, Markdown).  Two measurements that need a
+fresh process per case run on their own: ``threads.py`` (thread policies beside busy processes,
+``python -m ocsop_lite.bench.threads``) and ``pipeline.py`` (training-step time with and without
+the data pipeline, ``python -m ocsop_lite.bench.pipeline``).
 
 What is measured, all in the same process and run (so ratios compare like with like):
 
@@ -65,8 +68,10 @@ What is measured, all in the same process and run (so ratios compare like with l
 We chose (the issue leaves it open): the model is ``build_model(cfg, "I")`` and nothing
 else: the stages are its parts, timed through its own methods; the untrained detector's
 candidates are replaced by a fixed street set by a forward hook (``workload.py`` says how
-and why); threads are torch's default unless ``--threads`` (the issue's targets are for
-2 cores).
+and why); from the CLI, threads follow the package's rule (``ocsop_lite/threads.py``: the lite
+preset on one thread) unless ``--threads``, and the ``full`` block of a lite run takes every free
+CPU; ``run_benchmark`` called directly keeps the process's count unless ``threads`` (the
+issue's targets are for 2 cores).
 """
 from .measure import count_work, peak_mem, time_ms
 from .references import nms_python_loop, shapely_iou

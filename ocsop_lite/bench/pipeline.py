@@ -1,0 +1,115 @@
+"""Training-step time with and without the data pipeline: lite stage 1 (setting III) through
+``training.train_stage``, so loading, the flip augmentation and on-the-fly scene generation are
+all in the step, as in a real run.
+
+    python -m ocsop_lite.bench.pipeline [--steps 24] [--rounds 2] [--json OUT]
+
+Modes, each run in a fresh process (the lite thread rule of ``ocsop_lite.threads``: 1 intra-op
+thread), in turn, ``--rounds`` times:
+
+* ``disk``: the shipped frames of data_samples, read in the training process (the cheapest
+  pipeline: a small PNG and a label file a step);
+* ``stream0``: a new synthetic scene every step, made in the training process;
+* ``stream1``: a new scene every step, made in one DataLoader worker beside the step (the
+  ablation's data with the demo's worker);
+* ``stream1r2``: one worker, each scene used twice (the demo's ``train.stream_reuse`` = 2).
+
+Per-step time: the median of the gaps between consecutive steps after the first three (the
+worker's start and the warm-up), in ms; the mean is kept too, because a pipeline that falls
+behind shows as waits on some steps only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+MODES = ("disk", "stream0", "stream1", "stream1r2")
+
+
+def _child(mode: str, steps: int) -> dict:
+    """Runs in the measured process."""
+    from .. import threads as T
+
+    chosen = T.configure(None, T.LITE_THREADS)
+    T.tune_allocator()
+    import dataclasses
+
+    import torch
+
+    from ..config import get_config
+    from ..data.dataset import collate
+    from ..data.samples import find_samples
+    from ..experiments import datasets
+    from ..model.ocsop import build_model
+    from ..training import train_stage
+
+    cfg = get_config("lite")
+    workers = 1 if mode.startswith("stream1") else 0
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_workers=workers, seed=0))
+    if mode == "disk":
+        ssc, _, _ = datasets(cfg, find_samples(start=__file__), train=True)
+    else:
+        from ..data.synthetic.stream import streaming_datasets
+
+        ssc, _ = streaming_datasets(cfg, 0, reuse=2 if mode.endswith("r2") else 1)
+    model = build_model(cfg, setting="III", seed=0)
+    stamps: list[float] = []
+    with tempfile.TemporaryDirectory() as d:
+        train_stage(model, ssc, collate, cfg, setting="III", stage=1, steps=steps, out_dir=d,
+                    device=torch.device("cpu"), progress=False, ckpt_every=10 ** 9,
+                    on_step=lambda rec: stamps.append(time.perf_counter()))
+    gaps = [1e3 * (b - a) for a, b in zip(stamps, stamps[1:])][3:]
+    return {"mode": mode, "threads": chosen["threads"], "steps": steps, "median_ms": statistics.median(gaps),
+            "mean_ms": statistics.fmean(gaps), "max_ms": max(gaps)}
+
+
+def run(steps: int = 24, rounds: int = 2, modes=MODES) -> dict:
+    """Every mode in a fresh process, in turn, ``rounds`` times; the load before and after."""
+    if steps < 6:
+        raise ValueError(f"--steps must be >= 6 (three warm-up gaps are dropped), got {steps}")
+    out = {"load_before": list(os.getloadavg()), "runs": []}
+    for _ in range(rounds):
+        for mode in modes:
+            p = subprocess.run([sys.executable, "-m", "ocsop_lite.bench.pipeline", "--child", mode, "--steps", str(steps)],
+                               capture_output=True, text=True)
+            if p.returncode != 0:
+                raise RuntimeError(f"pipeline benchmark, mode {mode}: exit {p.returncode}\n{p.stderr[-2000:]}")
+            out["runs"].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    out["load_after"] = list(os.getloadavg())
+    out["median_ms"] = {m: statistics.median(r["median_ms"] for r in out["runs"] if r["mode"] == m) for m in modes}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ocsop_lite.bench.pipeline", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=24)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--json", default=None, help="write the result here")
+    ap.add_argument("--child", default=None, choices=MODES, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        print(json.dumps(_child(a.child, a.steps)))
+        return 0
+    try:
+        res = run(a.steps, a.rounds)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for m, v in res["median_ms"].items():
+        print(f"{m:10s} {v:8.1f} ms a step")
+    if a.json:
+        from ..io_utils import atomic_write_text
+
+        atomic_write_text(a.json, json.dumps(res, indent=1) + "\n")
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
