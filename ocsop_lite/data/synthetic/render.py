@@ -289,7 +289,8 @@ def _hits_of_pairs(prims, O32, ray_parts, dir_parts, pair_prim):
 BIG_PAIR = 4096     # rays: a (primitive, rays) pair this large is tested on its own (batching it only copies)
 
 
-def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: bool = False):
+def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: bool = False,
+                  big: int | None = None):
     """Update t (n,), pid (n,), nrm (n, 3) (or None) in place with the nearest hit of each ray
     over the (primitive, rays) pairs: pair i tests rays ``rays[i]`` with local directions
     ``local[i]`` against primitive ``pair_prim[i]``.  The result is that of testing the pairs
@@ -297,13 +298,15 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
     already in ``t``, the ground, over an equal hit), computed as: the pairs of more than
     BIG_PAIR rays in turn, the many small ones (culled screen rectangles, LiDAR column spans)
     batched per shape kind (``_hits_of_pairs``), then the lexicographic (t, pair) minimum of the
-    two.  World normal = A^T n, unit.  ``masks``: also return each pair's hit mask (its rays)."""
+    two.  World normal = A^T n, unit.  ``masks``: also return each pair's hit mask (its rays).
+    ``big``: the threshold (default BIG_PAIR; 0 tests every pair in turn)."""
+    big = BIG_PAIR if big is None else big
     pair_prim = np.asarray(pair_prim, np.int64)
     cur = np.full(len(t), -1, np.int64)                                           # winning pair (-1: ground / none)
     seen = [None] * len(rays) if masks else None
     small = []
     for i, n in enumerate(pair_prim):
-        if len(rays[i]) <= BIG_PAIR:
+        if len(rays[i]) <= big:
             small.append(i)
             continue
         tt, nl = intersect(int(prims.kind[n]), O32[n], local[i])
@@ -466,21 +469,16 @@ def cast_list(origin, dirs, prims, candidates, ground_z: float, *, max_dist: flo
     nrm = np.zeros((n, 3), np.float32)
     nrm[:, 2] = 1.0
     A = prims.A.astype(np.float32)
-    Oloc = np.einsum("pij,pj->pi", prims.A, o[None] - prims.centre)
+    O32 = np.einsum("pij,pj->pi", prims.A, o[None] - prims.centre).astype(np.float32)   # (P, 3) local origins
+    rays, local, pair_prim = [], [], []
     for p in range(len(prims)):
         cand = candidates(p)
-        if len(cand) == 0:
-            continue
-        tt, nl = intersect(int(prims.kind[p]), Oloc[p].astype(np.float32), dirs[cand] @ A[p].T)
-        win = tt < t[cand]
-        if not win.any():
-            continue
-        w = cand[win]
-        t[w] = tt[win]
-        pid[w] = p
-        nw = nl[win] @ A[p]
-        nw /= np.linalg.norm(nw, axis=1, keepdims=True) + 1e-12
-        nrm[w] = nw
+        if len(cand):
+            rays.append(cand)
+            local.append(dirs[cand] @ A[p].T)                                       # (k, 3) local dirs
+            pair_prim.append(p)
+    # a few hundred pairs of thousands of rays: in turn (batching them measured slower)
+    _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, big=0)
     return t, pid, nrm
 
 
