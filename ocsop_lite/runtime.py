@@ -57,8 +57,9 @@ def autocast(device: torch.device, bf16: bool | None = None):
 
     ``bf16=None`` (the default): bf16 on CUDA, float32 on a CPU; ``True``: bf16 autocast on
     either (refused on a CPU without AMX / AVX-512-BF16, where it would be emulated and slow);
-    ``False``: float32. docs/benchmarks.md ("bf16 autocast") has the measured speed of both; the
-    effect on a demo's metrics is not measured, so training's default stays float32.
+    ``False``: float32. docs/benchmarks.md ("bf16 autocast") has the measured speed of both and
+    one demo (seed 0) in each: its metrics moved inside the seed spread and a training step got
+    no faster, so training's default stays float32.
     """
     device = torch.device(device)
     enabled = device.type == "cuda" if bf16 is None else bool(bf16)

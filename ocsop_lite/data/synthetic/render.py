@@ -321,9 +321,7 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         pid[w] = n
         cur[w] = i
         if nrm is not None:
-            nw = nl[win] @ A[n]                                                   # (k, 3) A^T n
-            nw /= np.linalg.norm(nw, axis=1, keepdims=True) + 1e-12
-            nrm[w] = nw
+            nrm[w] = _world_normals(nl[win], A[n])
     if not small:
         return seen
     small = np.asarray(small, np.int64)
@@ -335,12 +333,11 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
     first = np.full(len(t), np.iinfo(np.int64).max)
     for (ray, pair, _, _), w in zip(hits, best):
         np.minimum.at(first, ray[w], small[pair[w]])                              # its earliest pair
-    for ray, pair, tt, nl in hits:
+    for (ray, pair, tt, nl), w in zip(hits, best):
         if masks:
             starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
             for s0, s1 in zip(starts, np.r_[starts[1:], len(pair)]):
                 seen[small[pair[s0]]] = np.isfinite(tt[s0:s1])
-    for (ray, pair, tt, nl), w in zip(hits, best):
         gp = small[pair[w]]
         rw = ray[w]
         w = w[(gp == first[rw]) & ((tt[w] < t[rw]) | ((tt[w] == t[rw]) & (gp < cur[rw])))]
@@ -352,10 +349,15 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         order = np.argsort(pw, kind="stable")
         bounds = np.flatnonzero(np.diff(pw[order])) + 1
         for g in np.split(order, bounds):                                         # one primitive's winners
-            nw = nl[w[g]] @ A[pw[g[0]]]                                           # (k, 3) A^T n
-            nw /= np.linalg.norm(nw, axis=1, keepdims=True) + 1e-12
-            nrm[rw[g]] = nw
+            nrm[rw[g]] = _world_normals(nl[w[g]], A[pw[g[0]]])
     return seen
+
+
+def _world_normals(nl: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """Unit world normals (k, 3) A^T n of local normals nl (k, 3) of one primitive (A (3, 3))."""
+    nw = nl @ A                                                                   # (k, 3) A^T n
+    nw /= np.linalg.norm(nw, axis=1, keepdims=True) + 1e-12
+    return nw
 
 
 def cast(origin, dirs, prims, rects, ground_z: float, *, normals: bool = True, max_dist: float = 400.0,
@@ -369,13 +371,8 @@ def cast(origin, dirs, prims, rects, ground_z: float, *, normals: bool = True, m
     """
     H, W, _ = dirs.shape
     o = np.asarray(origin, dtype=np.float64)
-    dz = dirs[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tg = np.where(dz < 0, (ground_z - o[2]) / dz, np.inf).astype(np.float32)     # (H, W) ground plane
-    dist_scale = np.linalg.norm(dirs, axis=-1)
-    tg[tg * dist_scale > max_dist] = np.inf
-    t = tg
-    pid = np.where(np.isfinite(tg), -2, -1).astype(np.int32)
+    t = _ground_t(o[2], dirs, ground_z, max_dist)                                    # (H, W) ground plane
+    pid = np.where(np.isfinite(t), -2, -1).astype(np.int32)
     nrm = np.zeros((H, W, 3), dtype=np.float32) if normals else None
     if normals:
         nrm[..., 2] = 1.0
@@ -449,7 +446,8 @@ class RayBins:
 
 
 def _ground_t(oz, dirs, ground_z: float, max_dist: float) -> np.ndarray:
-    """Ray parameter (n,) of the ground plane z = ground_z (inf: upwards, or beyond max_dist)."""
+    """Ray parameter (...,) of the rays dirs (..., 3) from height oz to the ground plane z = ground_z
+    (inf: upwards, or beyond max_dist)."""
     dz = dirs[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         tg = np.where(dz < 0, (ground_z - oz) / dz, np.inf).astype(np.float32)
