@@ -176,6 +176,16 @@ class EpochBatchSampler:
             step += 1
 
 
+# Batches a stream's worker may hold ready.  A stream that reuses its scenes (lite: each twice
+# in a block of 16 new ones, in a shuffled order) needs a new scene at almost every step at the
+# start of a block and almost none at its end; with PyTorch's default depth of 2 the worker
+# idles through the reused stretch and the step waits for it through the new one.  Measured
+# (lite stage 1, one training thread, one worker, reuse 2, 48 steps, mean ms per step, two
+# runs each): depth 2: 742 / 755, 8: 585, 16: 570 / 580, 32: 615.  We chose 16 (a block's new
+# scenes); a lite batch is 3.2 MB, so 16 hold about 52 MB per worker.
+STREAM_PREFETCH = 16
+
+
 def batches(dataset, batch_size: int, seed: int, stage: int, start_step: int, collate,
             rank: int = 0, world: int = 1, num_workers: int = 0,
             pin_memory: bool | None = None) -> Iterator[tuple[int, dict]]:
@@ -189,8 +199,9 @@ def batches(dataset, batch_size: int, seed: int, stage: int, start_step: int, co
       skips (reads and drops) the first ``start_step`` batches.
 
     ``num_workers`` > 0 (cfg.train.num_workers): that many DataLoader worker processes load or
-    generate the next batches (two ahead per worker) while the caller trains on this one; the
-    batches are the same as in-process loading, in the same order.  ``pin_memory`` (default:
+    generate the next batches (``STREAM_PREFETCH`` ahead per worker for a stream, two for
+    on-disk frames) while the caller trains on this one; the batches are the same as in-process
+    loading, in the same order.  ``pin_memory`` (default:
     when CUDA is available) page-locks them so ``move_batch``'s non-blocking copies overlap.
     The workers' seeds come from a generator of (seed, stage, start_step), not the global RNG.
     """
@@ -200,9 +211,10 @@ def batches(dataset, batch_size: int, seed: int, stage: int, start_step: int, co
         raise ValueError(f"num_workers (train.num_workers) must be an integer >= 0, got {num_workers!r}")
     pin = torch.cuda.is_available() if pin_memory is None else bool(pin_memory)
     gen = torch.Generator().manual_seed((seed * 1000 + stage * 100) * 100_003 + start_step)
+    stream = hasattr(dataset, "step_batches")
     opts = dict(num_workers=num_workers, pin_memory=pin, generator=gen,
-                prefetch_factor=2 if num_workers else None)
-    if hasattr(dataset, "step_batches"):
+                prefetch_factor=(STREAM_PREFETCH if stream else 2) if num_workers else None)
+    if stream:
         source = dataset.step_batches(batch_size, collate, stage=stage, start_step=start_step, rank=rank, world=world)
         expect = start_step
         for step, b in DataLoader(source, batch_size=None, **opts):
