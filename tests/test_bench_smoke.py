@@ -171,3 +171,5 @@ def test_pipeline_benchmark_times_real_training_steps():
     assert r["mode"] == "disk" and r["steps"] == 6 and r["threads"] >= 1
     assert 0 < r["median_ms"] <= r["max_ms"] and r["mean_ms"] > 0
     assert pipeline.main(["--steps", "3"]) == 2                               # too few steps to drop the warm-up
+    assert pipeline.main(["--modes", "disk", "tape"]) == 2                    # no such mode
+    assert pipeline.main(["--modes", "stream1r2", "--prefetch", "2", "0"]) == 2   # a depth must be >= 1

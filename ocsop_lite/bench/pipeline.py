@@ -2,7 +2,8 @@
 ``training.train_stage``, so loading, the flip augmentation and on-the-fly scene generation are
 all in the step, as in a real run.
 
-    python -m ocsop_lite.bench.pipeline [--steps 24] [--rounds 2] [--json OUT]
+    python -m ocsop_lite.bench.pipeline [--steps 48] [--rounds 2] [--json OUT]
+    python -m ocsop_lite.bench.pipeline --modes stream1r2 --prefetch 2 16    # A/B of the worker's depth
 
 Modes, each run in a fresh process (the lite thread rule of ``ocsop_lite.threads``: 1 intra-op
 thread), in turn, ``--rounds`` times:
@@ -15,8 +16,10 @@ thread), in turn, ``--rounds`` times:
 * ``stream1r2``: one worker, each scene used twice (the demo's ``train.stream_reuse`` = 2).
 
 Per-step time: the median of the gaps between consecutive steps after the first three (the
-worker's start and the warm-up), in ms; the mean is kept too, because a pipeline that falls
-behind shows as waits on some steps only.
+worker's start and the warm-up), in ms, and the mean, which is what sets a run's wall time: a
+pipeline that falls behind shows as waits on some steps only (with reuse 2 the stream needs a
+new scene at almost every step at the start of its 32-step blocks and almost none at their
+end, so the default of 48 steps spans a block and a half).
 """
 from __future__ import annotations
 
@@ -32,8 +35,9 @@ import time
 MODES = ("disk", "stream0", "stream1", "stream1r2")
 
 
-def _child(mode: str, steps: int) -> dict:
-    """Runs in the measured process."""
+def _child(mode: str, steps: int, prefetch: int | None = None) -> dict:
+    """Runs in the measured process. ``prefetch``: the stream worker's depth
+    (``training.STREAM_PREFETCH``) for this process; None keeps the package's."""
     from .. import threads as T
 
     chosen = T.configure(None, T.LITE_THREADS)
@@ -47,7 +51,11 @@ def _child(mode: str, steps: int) -> dict:
     from ..data.samples import find_samples
     from ..experiments import datasets
     from ..model.ocsop import build_model
+    from .. import training
     from ..training import train_stage
+
+    if prefetch is not None:
+        training.STREAM_PREFETCH = prefetch
 
     cfg = get_config("lite")
     workers = 1 if mode.startswith("stream1") else 0
@@ -65,44 +73,62 @@ def _child(mode: str, steps: int) -> dict:
                     device=torch.device("cpu"), progress=False, ckpt_every=10 ** 9,
                     on_step=lambda rec: stamps.append(time.perf_counter()))
     gaps = [1e3 * (b - a) for a, b in zip(stamps, stamps[1:])][3:]
-    return {"mode": mode, "threads": chosen["threads"], "steps": steps, "median_ms": statistics.median(gaps),
+    return {"mode": mode, "threads": chosen["threads"], "steps": steps,
+            "prefetch": training.STREAM_PREFETCH if mode.startswith("stream1") else None, "median_ms": statistics.median(gaps),
             "mean_ms": statistics.fmean(gaps), "max_ms": max(gaps)}
 
 
-def run(steps: int = 24, rounds: int = 2, modes=MODES) -> dict:
-    """Every mode in a fresh process, in turn, ``rounds`` times; the load before and after."""
+def run(steps: int = 48, rounds: int = 2, modes=MODES, prefetch=(None,)) -> dict:
+    """Every (mode, prefetch) in a fresh process, in turn, ``rounds`` times; the load before and
+    after. Keys of the summaries: the mode, or "mode@prefetch" when prefetch depths are given."""
     if steps < 6:
         raise ValueError(f"--steps must be >= 6 (three warm-up gaps are dropped), got {steps}")
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise ValueError(f"--modes must be some of {', '.join(MODES)}, got {modes}")
+    if any(d is not None and d < 1 for d in prefetch):
+        raise ValueError(f"--prefetch depths must be >= 1, got {prefetch}")
     out = {"load_before": list(os.getloadavg()), "runs": []}
+    keys = []
     for _ in range(rounds):
         for mode in modes:
-            p = subprocess.run([sys.executable, "-m", "ocsop_lite.bench.pipeline", "--child", mode, "--steps", str(steps)],
-                               capture_output=True, text=True)
-            if p.returncode != 0:
-                raise RuntimeError(f"pipeline benchmark, mode {mode}: exit {p.returncode}\n{p.stderr[-2000:]}")
-            out["runs"].append(json.loads(p.stdout.strip().splitlines()[-1]))
+            for depth in prefetch:
+                cmd = [sys.executable, "-m", "ocsop_lite.bench.pipeline", "--child", mode, "--steps", str(steps)]
+                if depth is not None:
+                    cmd += ["--prefetch", str(depth)]
+                p = subprocess.run(cmd, capture_output=True, text=True)
+                if p.returncode != 0:
+                    raise RuntimeError(f"pipeline benchmark, mode {mode}: exit {p.returncode}\n{p.stderr[-2000:]}")
+                r = json.loads(p.stdout.strip().splitlines()[-1])
+                r["key"] = mode if depth is None else f"{mode}@{depth}"
+                keys += [r["key"]] if r["key"] not in keys else []
+                out["runs"].append(r)
     out["load_after"] = list(os.getloadavg())
-    out["median_ms"] = {m: statistics.median(r["median_ms"] for r in out["runs"] if r["mode"] == m) for m in modes}
+    out["median_ms"] = {k: statistics.median(r["median_ms"] for r in out["runs"] if r["key"] == k) for k in keys}
+    out["mean_ms"] = {k: statistics.fmean(r["mean_ms"] for r in out["runs"] if r["key"] == k) for k in keys}
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ocsop_lite.bench.pipeline", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=24)
+    ap.add_argument("--steps", type=int, default=48)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--json", default=None, help="write the result here")
+    ap.add_argument("--modes", nargs="+", default=list(MODES), help=f"some of {', '.join(MODES)}")
+    ap.add_argument("--prefetch", nargs="+", type=int, default=None,
+                    help="the stream worker's depths to compare (default: the package's STREAM_PREFETCH)")
     ap.add_argument("--child", default=None, choices=MODES, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
-        print(json.dumps(_child(a.child, a.steps)))
+        print(json.dumps(_child(a.child, a.steps, a.prefetch[0] if a.prefetch else None)))
         return 0
     try:
-        res = run(a.steps, a.rounds)
+        res = run(a.steps, a.rounds, tuple(a.modes), tuple(a.prefetch) if a.prefetch else (None,))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for m, v in res["median_ms"].items():
-        print(f"{m:10s} {v:8.1f} ms a step")
+        print(f"{m:10s} {v:8.1f} ms a step (median), {res['mean_ms'][m]:8.1f} (mean)")
     if a.json:
         from ..io_utils import atomic_write_text
 
