@@ -52,7 +52,6 @@ def _child(mode: str, steps: int, prefetch: int | None = None) -> dict:
     from ..experiments import datasets
     from ..model.ocsop import build_model
     from .. import training
-    from ..training import train_stage
 
     if prefetch is not None:
         training.STREAM_PREFETCH = prefetch
@@ -69,13 +68,18 @@ def _child(mode: str, steps: int, prefetch: int | None = None) -> dict:
     model = build_model(cfg, setting="III", seed=0)
     stamps: list[float] = []
     with tempfile.TemporaryDirectory() as d:
-        train_stage(model, ssc, collate, cfg, setting="III", stage=1, steps=steps, out_dir=d,
+        training.train_stage(model, ssc, collate, cfg, setting="III", stage=1, steps=steps, out_dir=d,
                     device=torch.device("cpu"), progress=False, ckpt_every=10 ** 9,
                     on_step=lambda rec: stamps.append(time.perf_counter()))
     gaps = [1e3 * (b - a) for a, b in zip(stamps, stamps[1:])][3:]
     return {"mode": mode, "threads": chosen["threads"], "steps": steps,
             "prefetch": training.STREAM_PREFETCH if mode.startswith("stream1") else None, "median_ms": statistics.median(gaps),
             "mean_ms": statistics.fmean(gaps), "max_ms": max(gaps)}
+
+
+def _key(mode: str, depth: int | None) -> str:
+    """A run's summary key: the mode, or "mode@depth" when prefetch depths are compared."""
+    return mode if depth is None else f"{mode}@{depth}"
 
 
 def run(steps: int = 48, rounds: int = 2, modes=MODES, prefetch=(None,)) -> dict:
@@ -89,7 +93,7 @@ def run(steps: int = 48, rounds: int = 2, modes=MODES, prefetch=(None,)) -> dict
     if any(d is not None and d < 1 for d in prefetch):
         raise ValueError(f"--prefetch depths must be >= 1, got {prefetch}")
     out = {"load_before": list(os.getloadavg()), "runs": []}
-    keys = []
+    keys = [_key(mode, depth) for mode in modes for depth in prefetch]
     for _ in range(rounds):
         for mode in modes:
             for depth in prefetch:
@@ -100,8 +104,7 @@ def run(steps: int = 48, rounds: int = 2, modes=MODES, prefetch=(None,)) -> dict
                 if p.returncode != 0:
                     raise RuntimeError(f"pipeline benchmark, mode {mode}: exit {p.returncode}\n{p.stderr[-2000:]}")
                 r = json.loads(p.stdout.strip().splitlines()[-1])
-                r["key"] = mode if depth is None else f"{mode}@{depth}"
-                keys += [r["key"]] if r["key"] not in keys else []
+                r["key"] = _key(mode, depth)
                 out["runs"].append(r)
     out["load_after"] = list(os.getloadavg())
     out["median_ms"] = {k: statistics.median(r["median_ms"] for r in out["runs"] if r["key"] == k) for k in keys}
