@@ -31,7 +31,8 @@ We chose, because the paper is silent:
     few hundred CPU steps, not 25 epochs of SemanticKITTI. Each stage warms up linearly over
     its first 5 % of steps and decays the rate to 0 with a cosine (``lr_at``): on the demo
     data, setting III reached validation mIoU 8.07 after 600 steps with it and 4.34 with
-    a constant rate (one seed each; docs/choices.md). The rule is per phase: a stage, or an
+    a constant rate (one seed each; docs/choices.md); a peak of 2e-3 helps the depth and
+    setting III but hurts I's detector (docs/chain.md), so 1e-3 stays. The rule is per phase: a stage, or an
     arm's continuation from a checkpoint (experiments.py), runs its own warm-up + cosine over
     its own steps, with the same peak rate.
   * One checkpoint per stage (``stage{1,2,3}.pt``) plus ``last.pt`` written every
