@@ -55,8 +55,9 @@ def scores(model, mcfg, items, recall=False):
 
 out = {}
 # ---- stream vs disk, the same scenes
-st = S.SyntheticStream(cfg, seed=99)
-disk, strm = [], []
+streamed = [S.SyntheticStream(cfg, seed=99).item(i) for i in range(max(16, n_stream))]   # made once, sliced below
+strm = streamed[:n_stream]
+disk = []
 with tempfile.TemporaryDirectory() as tmp:
     tmp = Path(tmp)
     for f in range(n_stream):
@@ -65,11 +66,10 @@ with tempfile.TemporaryDirectory() as tmp:
         write_frame(tmp, FrameSpec("train", seq, f"{f:06d}", f"{f:06d}", S.STREAM_INDEX_OFFSET + f), seed=99)
         ds = D.SemanticKITTIDataset(tmp / "semantic_kitti", cfg, split=[seq], frames=[(seq, f"{f:06d}")])
         disk.append(ds[0])
-        strm.append(st.item(f))
 out["stream_vs_disk"] = {k: {"stream": scores(m, c, strm), "disk": scores(m, c, disk)} for k, (m, c) in models.items()}
 # ---- depth against priors
 prior_items = [S.SyntheticStream(cfg, seed=98, targets=False).item(i) for i in range(40)]
-test_items = [st.item(i) for i in range(12)]
+test_items = streamed[:12]
 with torch.no_grad():
     hw = tuple(models["I"][0].edd(test_items[0]["img"][None])[0][0].shape[2:])          # finest lifting scale
 ref_of = lambda it: pool_depth_min(it["depth"][None], hw)[0]                          # noqa: E731  (h, w)
@@ -101,7 +101,6 @@ out["depth_vs_priors"] = {k: round(a / n, 3) for k, (a, n) in acc.items()}
 # ---- validation vs stream
 _, _, val = datasets(cfg, val_data, train=False)
 val = [val[i] for i in range(len(val))]
-strm16 = [st.item(i) for i in range(16)]
-out["validation_vs_stream"] = {k: {"validation": scores(m, c, val, True), "stream": scores(m, c, strm16, True)}
+out["validation_vs_stream"] = {k: {"validation": scores(m, c, val, True), "stream": scores(m, c, streamed[:16], True)}
                                for k, (m, c) in models.items()}
 print(json.dumps(out, indent=1))

@@ -7,11 +7,15 @@ three-seed ablation (500), per seed and paired.  Prints one JSON object.
 
 The runs branch from the same stage 1 as the shipped ablation's seeds (checked: the start
 weights' sha256 of every arm equals the shipped record's), so a per-seed difference changes
-one thing, the number of stage-2 steps."""
+one thing, the number of stage-2 steps.  Paired differences follow the ablation's rule
+(``report_tables.paired_difference``): a result when the mean exceeds its std and every seed
+has the same sign."""
 import json
 import statistics as st
 import sys
 from pathlib import Path
+
+from ocsop_lite.report_tables import paired_difference
 
 ROOT = Path(__file__).resolve().parents[2]
 old = json.load(open(ROOT / "docs" / "ablation" / "ablation.json"))
@@ -56,8 +60,10 @@ for arm in rec_new:
 
 
 def paired(name, a, b):
+    """Per-seed differences of every figure the two arms share, by the ablation's own rule
+    (``report_tables.paired_difference``: mean, sample std, per seed, verdict)."""
     fa, fb = [figures(x) for x in a], [figures(x) for x in b]
-    out["paired"][name] = {k: ms([x[k] - y[k] for x, y in zip(fa, fb)]) for k in fa[0] if k in fb[0]}
+    out["paired"][name] = {k: paired_difference([x[k] for x in fa], [y[k] for y in fb]) for k in fa[0] if k in fb[0]}
 
 
 paired("I (1500) - I (500)", [rec_new["I"][s] for s in seeds], [record(old, "I", s) for s in seeds])
