@@ -234,6 +234,7 @@ class TrainConfig:
     bf16: bool | None = None         # autocast: None = bf16 on CUDA, float32 on CPU; True = bf16 (CPU needs AMX/AVX-512-BF16)
     compile: bool = False            # torch.compile the model for training (measured: does not pay within a CPU demo)
     stream_reuse: int = 1            # a streamed scene is used this many times (1: a new scene at every step)
+    det_stream_reuse: int = 1        # the same for the detection stream (stage 2), whose steps cost less than a frame
     flip: float = 0.5                # probability of a left-right flip of a training frame (data/augment.py; MonoScene's 0.5)
 
 

@@ -184,7 +184,16 @@ def training_sets(cfg: Config, seed: int, disk_ssc, disk_det, *, stream: bool = 
                         "on-the-fly frames), which this version does not have; run without --stream")
     from .data.synthetic.stream import streaming_datasets
 
-    return streaming_datasets(cfg, seed, reuse=cfg.train.stream_reuse)
+    return streaming_datasets(cfg, seed, reuse=cfg.train.stream_reuse, det_reuse=cfg.train.det_stream_reuse)
+
+
+def stream_frames_label(cfg: Config) -> str:
+    """How often a streamed training run sees a new scene (``train.stream_reuse``,
+    ``train.det_stream_reuse``), for the reports and the ablation's JSON."""
+    def every(n: int) -> str:
+        return "every step" if n == 1 else f"every {n} steps"
+    r, d = cfg.train.stream_reuse, cfg.train.det_stream_reuse
+    return f"a new scene {every(r)}" + ("" if d == r else f" (detection stream: {every(d)})")
 
 
 @dataclasses.dataclass
@@ -423,7 +432,7 @@ def ablation_json(cfg: Config, results: dict, *, arms, wall: float, command: str
         "steps": arm_steps(cfg, len(data.ssc_train), len(data.det_train) if data.det_train is not None else 0),
         "lr_rule": LR_RULE,
         "train_data": "stream (synthetic world, on the fly)" if stream else "on-disk training frames",
-        "train_frames": "a new scene every step" if stream else len(data.ssc_train), "val_frames": len(data.ssc_val),
+        "train_frames": stream_frames_label(cfg) if stream else len(data.ssc_train), "val_frames": len(data.ssc_val),
         "choices": {"loss.det_stage3": cfg.loss.det_stage3, "fusion.gt_mix_prob": cfg.fusion.gt_mix_prob,
                     "fusion.gt_jitter": list(cfg.fusion.gt_jitter)},
         "stage1": [flat_record(results[s]["stage1"]) for s in seeds if "stage1" in results[s]],
@@ -538,7 +547,7 @@ def demo(out_dir, *, cfg: Config, device="cpu", seed: int = 0, progress: bool = 
                "total": round(time.perf_counter() - t0, 1)}
     info = {"root": os.path.relpath(data_dir, out_dir),     # relative to the run folder: no machine path in a report
             "train": "stream (synthetic world, on the fly)" if stream else "on-disk frames",
-            "train_frames": (f"a new scene every {cfg.train.stream_reuse} step(s)" if stream else len(ssc)), "val_frames": len(ssc_val),
+            "train_frames": stream_frames_label(cfg) if stream else len(ssc), "val_frames": len(ssc_val),
             "detection_frames": len(det) if det is not None else 0}
     write_report(out_dir, records, cfg, data_info=info, figures=figures, timings=timings,
                  steps=arm_steps(cfg, len(ssc), len(det) if det is not None else 0))

@@ -7,6 +7,7 @@ checked on a few frames.  Nothing here is timed.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -335,5 +336,28 @@ def test_streaming_datasets_for_training():
     assert S.streaming_datasets(CFG)[0].seed == CFG.train.seed
     ps, pd = S.streaming_datasets(CFG, seed=4, pool=8)
     assert len(ps) == len(pd) == 8 and ps.cache == 8
-    rs, _ = S.streaming_datasets(CFG, seed=4, reuse=2)
-    assert rs.reuse == 2 and rs.cache == rs.block
+    rs, rd = S.streaming_datasets(CFG, seed=4, reuse=2)
+    assert rs.reuse == rd.reuse == 2 and rs.cache == rs.block
+    rs, rd = S.streaming_datasets(CFG, seed=4, reuse=2, det_reuse=4)      # the detection stream's own reuse
+    assert rs.reuse == 2 and rd.reuse == 4 and rd.cache == rd.block
+    # reuse 4: a block of 64 items uses its 16 new frames 4 times each; the blocks follow each other
+    items = [rd.frame_of(k, stage=2) for k in range(2 * 64)]
+    first = S.STAGE_FRAMES                                   # stage 2 starts one stage of frames in
+    for b in range(2):
+        block = items[b * 64:(b + 1) * 64]
+        assert sorted(set(block)) == list(range(first + 16 * b, first + 16 * (b + 1)))
+        assert all(block.count(f) == 4 for f in set(block))
+    with pytest.raises(ValueError, match="reuse"):
+        S.streaming_datasets(CFG, seed=4, det_reuse=0)
+
+
+def test_stream_frames_label_names_both_reuses():
+    from ocsop_lite.experiments import stream_frames_label
+
+    tc = CFG.train
+    assert stream_frames_label(dataclasses.replace(CFG, train=dataclasses.replace(tc, stream_reuse=1, det_stream_reuse=1))) \
+        == "a new scene every step"
+    assert stream_frames_label(dataclasses.replace(CFG, train=dataclasses.replace(tc, stream_reuse=2, det_stream_reuse=2))) \
+        == "a new scene every 2 steps"
+    assert stream_frames_label(dataclasses.replace(CFG, train=dataclasses.replace(tc, stream_reuse=2, det_stream_reuse=4))) \
+        == "a new scene every 2 steps (detection stream: every 4 steps)"

@@ -423,12 +423,16 @@ class StepBatches(torch.utils.data.IterableDataset):
 
 
 def streaming_datasets(cfg: Config, seed: int | None = None, *, pool: int | None = None, reuse: int = 1,
+                       det_reuse: int | None = None,
                        supersample: int | None = None) -> tuple[SyntheticStream, SyntheticStream]:
     """(SSC training stream, detection training stream) of stream ``seed`` (None: cfg.train.seed)
     for ``training.train(ssc_dataset=..., det_dataset=...)``: a new scene at every item by
-    default; ``reuse=r`` uses each scene r times, ``pool=N`` the same N scenes (``SyntheticStream``).
+    default; ``reuse=r`` uses each scene r times, ``pool=N`` the same N scenes (``SyntheticStream``);
+    ``det_reuse`` (None: ``reuse``) is the detection stream's own r.
     The detection stream skips the targets.  Validation stays on a written data set
     (``make-data``'s val frames, whose RNG indices the stream never uses)."""
     seed = cfg.train.seed if seed is None else seed
-    kw = dict(pool=pool, reuse=reuse, supersample=supersample, cache=pool)
-    return SyntheticStream(cfg, seed, **kw), SyntheticStream(cfg, seed, targets=False, **kw)
+    kw = dict(pool=pool, supersample=supersample, cache=pool)
+    det_reuse = reuse if det_reuse is None else det_reuse
+    return (SyntheticStream(cfg, seed, reuse=reuse, **kw),
+            SyntheticStream(cfg, seed, targets=False, reuse=det_reuse, **kw))
