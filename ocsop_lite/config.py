@@ -273,7 +273,7 @@ def _lite() -> Config:
         unet=UNetConfig(channels=(16, 32, 96), head_channels=16, head_branch_convs=1, head_dilations=(1, 3),
                         head_upsample="shuffle", process_dilations=((), (1, 2, 3, 3)), reduction=2, inner_min=16),
         fusion=FusionConfig(level=2),
-        train=TrainConfig(steps=(200, 500, 200), lr=1e-3, stream_reuse=2))   # a streamed scene serves 2 steps
+        train=TrainConfig(steps=(200, 500, 200), lr=1e-3, stream_reuse=2, det_stream_reuse=2))   # a streamed scene serves 2 steps
 
 
 def _full() -> Config:

@@ -351,6 +351,14 @@ def test_streaming_datasets_for_training():
         S.streaming_datasets(CFG, seed=4, det_reuse=0)
 
 
+def test_lite_preset_streams_reuse_each_scene_twice():
+    # the demo's and the shipped ablation's data: both streams use each scene twice
+    from ocsop_lite.experiments import training_sets
+
+    ssc, det = training_sets(CFG, 3, None, None, stream=True)
+    assert (ssc.reuse, det.reuse, ssc.targets, det.targets) == (2, 2, True, False)
+
+
 def test_stream_frames_label_names_both_reuses():
     from ocsop_lite.experiments import stream_frames_label
 
