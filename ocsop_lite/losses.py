@@ -18,7 +18,8 @@ loss for it. We chose MonoScene's losses (monoscene/loss/ssc_loss.py), exactly:
 * ``geo_scal`` (geometric): the same three terms for "occupied" (p = 1 - p_empty,
   t = [y != 0]), specificity on the empty probability.
   BCE(x, 1) = -max(log x, -100), as torch's ``binary_cross_entropy``.
-* ``depth``: CaDDN's depth supervision: cross-entropy of the depth logits against the bin
+* ``depth``: CaDDN-style depth supervision without its focal term and foreground weighting (we
+  chose plain cross-entropy): cross-entropy of the depth logits against the bin
   of the measured depth, at every lifting scale, over the pixels that have a depth in
   [d_min, d_max) (mean over those pixels, then over scales). The input-resolution depth
   map (``batch["depth"]``, 0 = no value) is min-pooled to each scale's size (the nearest

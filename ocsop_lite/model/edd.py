@@ -14,8 +14,8 @@ The paper does not give the encoder, the decoders, their widths or scales. We ch
   strides 2, 4, 8, 16 with the channels given in ``enc_channels``).
 * **Two decoders of the same design, separate weights** (that is the "dual"): a U-Net /
   FPN top-down path from stride 16 to the finest lifting scale: at each level, upsample
-  (bilinear) the coarser output, add the 1x1-projected encoder skip of that stride (the
-  RGB image at stride 1), then a residual 3x3 block. Width ``dec_channels`` at strides >= 4,
+  (bilinear) the coarser output, concatenate the 1x1-projected encoder skip of that stride
+  (the RGB image at stride 1), then a residual 3x3 block. Width ``dec_channels`` at strides >= 4,
   halved at stride 2 and quartered at stride 1 (the fine levels hold the most pixels).
 * **Heads**: at every stride in ``lift_scales`` a 1x1 conv gives D depth logits (depth
   decoder) and C content features (content decoder). All scales are lifted and summed.
