@@ -11,7 +11,7 @@ Figures (PNG, written atomically next to ``report.md``):
   * ``per_class_iou.png``: per-class IoU bars of the arms (the paper's question: does
     object-centric awareness raise the foreground classes without hurting the rest?);
   * ``bev_val.png``: BEV of ground truth, III and I on validation frames, FoV shaded;
-  * ``scene_3d_{gt,...}.png``: pyvista renders, unknown voxels at 20 % opacity (Fig. 3);
+  * ``scene_3d_{gt,...}.png``: pyvista renders, unknown voxels at 20 % opacity (the paper's Fig. 4);
   * ``detection_bev_I.png``: the heatmap with ground-truth and kept boxes of setting I;
   * ``loss_curves.png``: the loss terms of every phase.
 """

@@ -123,7 +123,8 @@ def table_per_class(results: dict, *, fov: bool = False, digits: int = 2, shares
         lines.append(_row(cells))
     lines.append("")
     lines.append(f"Objects: {', '.join(OBJECT_ORDER)}; background: {', '.join(BACKGROUND_ORDER)}. "
-                 "IoU: occupancy only; mIoU: mean of the 19 class IoUs (percent"
+                 "IoU: occupancy only; mIoU: mean of the class IoUs, '-' (a class in neither ground truth nor prediction) "
+                 "left out (percent"
                  + (", voxels in the camera FoV" if fov else "") + ").")
     return "\n".join(lines) + "\n"
 

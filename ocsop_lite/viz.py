@@ -13,7 +13,7 @@ We chose (the paper only shows figures): in the BEV, each (x, y) column shows it
 semantic voxel (as seen from above); a column with no semantic voxel is grey when it holds an
 unknown voxel, white when all empty; cells outside the camera FoV get 30 % of a blue tint (a
 plain darkening would turn empty cells into the unknown grey). In the 3D render, unknown voxels
-are grey at 20 % opacity (the paper's Fig. 3), voxels outside the FoV get the same tint. Image overlays use a z-buffer: the nearest voxel wins a pixel.
+are grey at 20 % opacity (the paper's Fig. 4), voxels outside the FoV get the same tint. Image overlays use a z-buffer: the nearest voxel wins a pixel.
 """
 from __future__ import annotations
 

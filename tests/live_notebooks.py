@@ -304,10 +304,14 @@ def _run_all(page, path: str, timeout_s: float) -> dict:
 
 
 def _widget_image(interact) -> str | None:
-    """The src of the (last) image the interact's output area shows, None if it shows none."""
-    imgs = interact.locator(".widget-output img")
-    n = imgs.count()
-    return imgs.nth(n - 1).get_attribute("src") if n else None
+    """The src of the (last) image the interact's output area shows, None if it shows none.
+    One query inside the page: counting the images and then reading the last one's src in two
+    calls races with the callback, which clears the output area in between (the second call
+    then waited out Playwright's 30 s for an image that was gone: a flaky failure of
+    test_live_check_catches_a_failing_callback, whose callback raises)."""
+    return interact.evaluate(
+        "e => { const i = e.querySelectorAll('.widget-output img');"
+        " return i.length ? i[i.length - 1].getAttribute('src') : null; }")
 
 
 def _move_one_widget(page, path: str, timeout_s: float):
