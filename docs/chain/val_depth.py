@@ -1,7 +1,7 @@
 """Why the validation frames' depth AbsRel (0.53 for checkpoint I) is worse than the stream's
 (0.34) when every other score agrees (chain.md, section 1).  Prints one JSON object.
 
-    python docs/chain/val_depth.py VAL_DATA [N_STREAM]
+    python docs/chain/val_depth.py VAL_DATA [N_STREAM [MAKE_DATA_SEED]]
 
 For the shipped checkpoints (data_samples/checkpoint_{I,III}.pt), on the 16 validation frames of
 VAL_DATA (the demo's, seed 0) and on N_STREAM (16) scenes of stream seed 99, with
@@ -13,19 +13,27 @@ the depth min-pooled to that size, pixels with a depth in [depth_min, depth_max)
 * per depth band (2-5, 5-10, 10-20, 20-52 m): share of the pixels, AbsRel, mean signed
   relative error (d_hat - d) / d;
 * ``reweighted``: the stream's per-band AbsRel weighted with validation's band shares, i.e. what
-  validation would score if only its depth distribution differed from the stream's."""
+  validation would score if only its depth distribution differed from the stream's;
+* ``near_classes``: the first 4 validation scenes of make-data seed MAKE_DATA_SEED (0, the
+  demo's) regenerated at full size (``frame.generate_frame``): per scene, the share of its
+  depth pixels nearer than 5 m and what they show (primitive class, or ground)."""
 import json
 import os
 import sys
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from ocsop_lite.checkpoint import model_from_checkpoint  # noqa: E402
 from ocsop_lite.config import get_config  # noqa: E402
 from ocsop_lite.data import dataset as D  # noqa: E402
+from ocsop_lite.classes import CLASS_NAMES  # noqa: E402
 from ocsop_lite.data.synthetic import stream as S  # noqa: E402
+from ocsop_lite.data.synthetic.cameras import camera_for_sequence  # noqa: E402
+from ocsop_lite.data.synthetic.frame import generate_frame  # noqa: E402
+from ocsop_lite.data.synthetic.writer import VAL_INDEX_OFFSET, VAL_SEQUENCE  # noqa: E402
 from ocsop_lite.experiments import datasets  # noqa: E402
 from ocsop_lite.inference import depth_absrel  # noqa: E402
 from ocsop_lite.losses import pool_depth_min  # noqa: E402
@@ -35,6 +43,7 @@ torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
 val_data = sys.argv[1]
 n_stream = int(sys.argv[2]) if len(sys.argv) > 2 else 16
+make_data_seed = int(sys.argv[3]) if len(sys.argv) > 3 else 0
 BANDS = ((2.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 52.0))
 
 
@@ -85,4 +94,14 @@ for k in ("I", "III"):
     assert abs(check - v["absrel"]) < 1e-3, (check, v["absrel"])
     rew = sum(vb["share"] * sb["absrel"] for vb, sb in zip(v["bands"], s["bands"]) if sb["absrel"] is not None)
     out[k] = {"validation": v, "stream": s, "reweighted": round(rew, 3)}
+near = []
+for j in range(4):
+    f = generate_frame(make_data_seed, VAL_INDEX_OFFSET + j, camera_for_sequence(VAL_SEQUENCE))
+    d, pid = f["depth"], f["pid"]                                                       # (H, W) full size
+    m = (d > 0) & (d < 5.0)
+    cls = np.where(pid[m] >= 0, f["scene"].prims.cls[np.maximum(pid[m], 0)], -1)
+    names, counts = np.unique(cls, return_counts=True)
+    near.append({"val_frame": j, "share_below_5m": round(float(m.sum() / max((d > 0).sum(), 1)), 3),
+                 "pixels": {("ground" if c < 0 else CLASS_NAMES[c]): int(n) for c, n in zip(names, counts)}})
+out["near_classes"] = {"make_data_seed": make_data_seed, "frames": near}
 print(json.dumps(out, indent=1))
