@@ -76,7 +76,7 @@ ARMS = ("I", "II", "III (=SSC)", "III (=total)", "IV", "I (no fusion)", "I (GT b
 # the demo: I against III with the same SSC steps (III (=total), 700 more steps, is in the ablation:
 # with it the demo does not fit its 10 minutes on 2 cores)
 DEMO_ARMS = ("I", "III (=SSC)", "I (no fusion)", "I (GT boxes)")
-DEMO_STREAM_WORKERS = 1     # the stream's scenes are made in one worker process, beside the training step
+STREAM_WORKERS = 1          # a streamed run makes its scenes in one worker process, beside the training step
 ARM_SETTING = {"I": "I", "II": "II", "III (=SSC)": "III", "III (=total)": "III", "IV": "IV",
                "I (no fusion)": "I", "I (GT boxes)": "I"}
 DIAGNOSTIC_MODE = {"I (no fusion)": "off", "I (GT boxes)": "gt"}      # evaluation-only arms of I's model
@@ -185,6 +185,17 @@ def training_sets(cfg: Config, seed: int, disk_ssc, disk_det, *, stream: bool = 
     from .data.synthetic.stream import streaming_datasets
 
     return streaming_datasets(cfg, seed, reuse=cfg.train.stream_reuse, det_reuse=cfg.train.det_stream_reuse)
+
+
+def stream_workers(cfg: Config, stream: bool) -> Config:
+    """``cfg`` with the stream made in ``STREAM_WORKERS`` worker process(es) when a streamed run
+    leaves ``train.num_workers`` at 0 (an explicit value is kept).  The batches are the same in
+    or out of process (``training.batches``), so only the time changes: measured on the quiet
+    machine, 200 lite III steps of one ablation seed take 70 s with the worker against 110 s
+    with the frames made in the training process, with bit-identical metrics (docs/chain.md)."""
+    if stream and cfg.train.num_workers == 0:
+        return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_workers=STREAM_WORKERS))
+    return cfg
 
 
 def stream_frames_label(cfg: Config) -> str:
@@ -399,6 +410,7 @@ def ablation(cfg: Config, data_dir, out_dir, *, arms=ARMS, seeds=(0,), device="c
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     arms = expand_arms(arms)
+    cfg = stream_workers(cfg, stream)                   # as the demo: the stream's scenes off the training process
     disk_ssc, disk_det, ssc_val = datasets(cfg, data_dir, train=not stream)
     results: dict[int, dict] = {}
     for seed in seeds:
@@ -520,8 +532,7 @@ def demo(out_dir, *, cfg: Config, device="cpu", seed: int = 0, progress: bool = 
                                progress=progress)
     t_data = time.perf_counter() - t0
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
-    if stream and cfg.train.num_workers == 0:
-        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_workers=DEMO_STREAM_WORKERS))
+    cfg = stream_workers(cfg, stream)
     disk_ssc, disk_det, ssc_val = datasets(cfg, data_dir, train=not stream)
     ssc, det = training_sets(cfg, seed, disk_ssc, disk_det, stream=stream)
     data = Data(ssc, det, ssc_val, collate)

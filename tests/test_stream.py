@@ -359,6 +359,18 @@ def test_lite_preset_streams_reuse_each_scene_twice():
     assert (ssc.reuse, det.reuse, ssc.targets, det.targets) == (2, 2, True, False)
 
 
+def test_streamed_runs_make_their_scenes_in_a_worker():
+    # the demo and the ablation: a streamed run with num_workers 0 gets one worker; an explicit value stays
+    from ocsop_lite.experiments import STREAM_WORKERS, stream_workers
+
+    tc = CFG.train
+    assert tc.num_workers == 0 and STREAM_WORKERS == 1
+    assert stream_workers(CFG, True).train.num_workers == 1
+    assert stream_workers(CFG, False) is CFG
+    two = dataclasses.replace(CFG, train=dataclasses.replace(tc, num_workers=2))
+    assert stream_workers(two, True).train.num_workers == 2
+
+
 def test_stream_frames_label_names_both_reuses():
     from ocsop_lite.experiments import stream_frames_label
 
