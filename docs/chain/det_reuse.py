@@ -13,10 +13,11 @@ so a per-seed difference of I changes one thing, how often stage 2 sees a new sc
 in 1500 steps against 375).  Paired differences follow the ablation's rule
 (``report_tables.paired_difference``)."""
 import json
-import statistics as st
 import sys
 
-from ocsop_lite.report_tables import paired_difference
+from runs import by_seed as of
+from runs import paired as paired_figures
+from runs import summary
 
 cut = sys.argv.index("--")
 runs = {"reuse 2": [json.load(open(p)) for p in sys.argv[1:cut]],
@@ -36,19 +37,12 @@ def figures(r):
     return f
 
 
-def of(docs, arm):
-    return {r["seed"]: r for d in docs for r in d["records"].get(arm, [])}
-
-
 seeds = sorted(of(runs["reuse 4"], "I"))
 assert sorted(of(runs["reuse 2"], "I")) == seeds, "the two sets must hold the same seeds"
 out = {"seeds": seeds, "steps": runs["reuse 4"][0]["steps"], "arms": {}, "paired": {}}
 for name, docs in runs.items():
     for arm in ("I", "I (no fusion)", "I (GT boxes)", "III (=SSC)"):
-        fs = [figures(of(docs, arm)[s]) for s in seeds]
-        out["arms"][f"{arm}, det reuse {name[-1]}"] = {
-            k: {"mean": round(st.mean(x), 3), "std": round(st.stdev(x), 3) if len(x) > 1 else None, "per_seed": [round(v, 3) for v in x]}
-            for k in fs[0] for x in [[f[k] for f in fs]]}
+        out["arms"][f"{arm}, det reuse {name[-1]}"] = summary([of(docs, arm)[s] for s in seeds], figures)
 # III (=SSC) never reads the detection stream: the resumed copies must score as the originals
 same_iii = all(figures(of(runs["reuse 2"], "III (=SSC)")[s]) == figures(of(runs["reuse 4"], "III (=SSC)")[s])
                for s in seeds)
@@ -56,8 +50,7 @@ out["III (=SSC) identical in both sets"] = same_iii
 
 
 def paired(name, a, b):
-    fa, fb = [figures(x) for x in a], [figures(x) for x in b]
-    out["paired"][name] = {k: paired_difference([x[k] for x in fa], [y[k] for y in fb]) for k in fa[0] if k in fb[0]}
+    out["paired"][name] = paired_figures(a, b, figures)
 
 
 I2, I4 = of(runs["reuse 2"], "I"), of(runs["reuse 4"], "I")

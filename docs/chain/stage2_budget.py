@@ -11,11 +11,11 @@ one thing, the number of stage-2 steps.  Paired differences follow the ablation'
 (``report_tables.paired_difference``): a result when the mean exceeds its std and every seed
 has the same sign."""
 import json
-import statistics as st
 import sys
 from pathlib import Path
 
-from ocsop_lite.report_tables import paired_difference
+from runs import by_seed, summary
+from runs import paired as paired_figures
 
 ROOT = Path(__file__).resolve().parents[2]
 old = json.load(open(ROOT / "docs" / "ablation" / "ablation.json"))
@@ -23,7 +23,7 @@ new = [json.load(open(p)) for p in sys.argv[1:]]
 
 
 def record(doc, arm, seed):
-    return next((r for r in doc["records"].get(arm, []) if r["seed"] == seed), None)
+    return by_seed([doc], arm).get(seed)
 
 
 def figures(r):
@@ -41,29 +41,21 @@ def figures(r):
     return f
 
 
-def ms(xs):
-    return {"mean": round(st.mean(xs), 3), "std": round(st.stdev(xs), 3) if len(xs) > 1 else None,
-            "per_seed": [round(x, 3) for x in xs]}
-
-
 seeds = sorted({r["seed"] for d in new for r in d["records"]["I"]})
-rec_new = {arm: {r["seed"]: r for d in new for r in d["records"].get(arm, [])} for arm in new[0]["records"]}
+rec_new = {arm: by_seed(new, arm) for arm in new[0]["records"]}
 same_start = all(rec_new[arm][s].get("start_sha256") == record(old, arm, s).get("start_sha256")
                  for arm in rec_new for s in seeds)
 out = {"seeds": seeds, "steps_new": new[0]["steps"], "steps_shipped": old["steps"],
        "same_start_weights_as_the_shipped_ablation": same_start, "arms": {}, "paired": {}}
 for arm in rec_new:
-    fn = [figures(rec_new[arm][s]) for s in seeds]
-    fo = [figures(record(old, arm, s)) for s in seeds]
-    out["arms"][f"{arm}, stage 2 1500"] = {k: ms([f[k] for f in fn]) for k in fn[0]}
-    out["arms"][f"{arm}, stage 2 500 (shipped ablation)"] = {k: ms([f[k] for f in fo]) for k in fo[0]}
+    out["arms"][f"{arm}, stage 2 1500"] = summary([rec_new[arm][s] for s in seeds], figures)
+    out["arms"][f"{arm}, stage 2 500 (shipped ablation)"] = summary([record(old, arm, s) for s in seeds], figures)
 
 
 def paired(name, a, b):
     """Per-seed differences of every figure the two arms share, by the ablation's own rule
     (``report_tables.paired_difference``: mean, sample std, per seed, verdict)."""
-    fa, fb = [figures(x) for x in a], [figures(x) for x in b]
-    out["paired"][name] = {k: paired_difference([x[k] for x in fa], [y[k] for y in fb]) for k in fa[0] if k in fb[0]}
+    out["paired"][name] = paired_figures(a, b, figures)
 
 
 paired("I (1500) - I (500)", [rec_new["I"][s] for s in seeds], [record(old, "I", s) for s in seeds])

@@ -18,10 +18,9 @@ changes no batch: III (=SSC) of seed 0 made that way (RUNT/check_w1) scores exac
     python docs/chain/total_budget.py RUN/seed*/ablation.json -- RUNT/seed*/ablation.json \\
         [--check RUNT/check_w1/ablation.json]"""
 import json
-import statistics as st
 import sys
 
-from ocsop_lite.report_tables import paired_difference
+from runs import by_seed, paired, summary
 
 args = sys.argv[1:]
 check = None
@@ -34,10 +33,6 @@ base = [json.load(open(p)) for p in args[:cut]]
 total = [json.load(open(p)) for p in args[cut + 1:]]
 
 
-def of(docs, arm):
-    return {r["seed"]: r for d in docs for r in d["records"].get(arm, [])}
-
-
 def figures(r):
     off, lite = r["official"]["all"], r["lite"]["all"]
     return {"lite miou": lite["miou"], "lite miou_obj": lite["miou_obj"], "lite miou_bg": lite["miou_bg"],
@@ -46,7 +41,7 @@ def figures(r):
             "depth absrel": r["depth"]["absrel"]}
 
 
-I, III, TOT = of(base, "I"), of(base, "III (=SSC)"), of(total, "III (=total)")
+I, III, TOT = by_seed(base, "I"), by_seed(base, "III (=SSC)"), by_seed(total, "III (=total)")
 seeds = sorted(TOT)
 assert all(s in I for s in seeds)
 # III (=total) and III (=SSC) both start as stage 1's setting-III model: the same start weights
@@ -54,14 +49,11 @@ same_start = all(TOT[s]["start_sha256"] == III[s]["start_sha256"] for s in seeds
 out = {"seeds": seeds, "steps": total[0]["steps"], "same_start_weights_as_III_SSC": same_start, "arms": {},
        "paired": {}}
 for name, recs in (("I (1500)", I), ("III (=SSC)", III), ("III (=total), 1700 continuation steps", TOT)):
-    fs = [figures(recs[s]) for s in seeds]
-    out["arms"][name] = {k: {"mean": round(st.mean(x), 3), "std": round(st.stdev(x), 3) if len(x) > 1 else None,
-                             "per_seed": [round(v, 3) for v in x]} for k in fs[0] for x in [[f[k] for f in fs]]}
+    out["arms"][name] = summary([recs[s] for s in seeds], figures)
     if name.startswith("III (=total)"):
         out["arms"][name]["train seconds"] = [recs[s]["train_seconds"] for s in seeds]
 for name, a, b in (("I (1500) - III (=total)", I, TOT), ("III (=total) - III (=SSC)", TOT, III)):
-    fa, fb = [figures(a[s]) for s in seeds], [figures(b[s]) for s in seeds]
-    out["paired"][name] = {k: paired_difference([x[k] for x in fa], [y[k] for y in fb]) for k in fa[0]}
+    out["paired"][name] = paired([a[s] for s in seeds], [b[s] for s in seeds], figures)
 if check is not None:
     w = check["records"]["III (=SSC)"][0]
     out["worker_check"] = {"seed": w["seed"], "identical_to_in_process": figures(w) == figures(III[w["seed"]]),

@@ -1,0 +1,29 @@
+"""What the run-summary scripts of docs/chain (stage2_budget.py, det_reuse.py, total_budget.py)
+share: records of an arm by seed, mean / sample std over seeds, paired differences by the
+ablation's rule (``report_tables.paired_difference``).  Each script picks its own figures."""
+import statistics as st
+
+from ocsop_lite.report_tables import paired_difference
+
+
+def by_seed(docs, arm) -> dict:
+    """{seed: record} of ``arm`` over ablation JSON documents."""
+    return {r["seed"]: r for d in docs for r in d["records"].get(arm, [])}
+
+
+def mean_std(xs) -> dict:
+    """Mean, sample std (None for one seed) and the per-seed values, rounded to 3 digits."""
+    return {"mean": round(st.mean(xs), 3), "std": round(st.stdev(xs), 3) if len(xs) > 1 else None,
+            "per_seed": [round(x, 3) for x in xs]}
+
+
+def summary(records, figures) -> dict:
+    """``mean_std`` of every figure of ``figures(record)`` over the records (one per seed)."""
+    fs = [figures(r) for r in records]
+    return {k: mean_std([f[k] for f in fs]) for k in fs[0]}
+
+
+def paired(a, b, figures) -> dict:
+    """Per-seed differences a - b of every figure both records have (lists of records, one per seed)."""
+    fa, fb = [figures(x) for x in a], [figures(y) for y in b]
+    return {k: paired_difference([x[k] for x in fa], [y[k] for y in fb]) for k in fa[0] if k in fb[0]}
