@@ -231,13 +231,29 @@ dist.destroy_process_group()
 """
 
 
+def _killed_by_signal(r: subprocess.CompletedProcess) -> bool:
+    """torch.distributed.run's report of a rank that died by a signal (negative exit code)."""
+    return r.returncode != 0 and "ChildFailedError" in r.stderr and "exitcode  : -" in r.stderr
+
+
 def test_ddp_two_processes_keep_identical_parameters(tmp_path):
+    """Two gloo ranks, one DDP step: the parameters are equal on both ranks and have moved.
+
+    One retry, only when a rank died by a signal and printed no result: in one CI run of 20
+    or so, rank 1 aborted inside torch ("terminate called without an active exception",
+    SIGABRT) after the step, which ten reruns here never repeated.  A wrong result, an error
+    exit or a second death fails the test."""
     script = tmp_path / "ddp.py"
     script.write_text(DDP_SCRIPT)
     env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", "29517", str(script), str(SAMPLES / "semantic_kitti"), str(tmp_path / "run")]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    for attempt, port in enumerate(("29517", "29527")):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+               "--master_port", port, str(script), str(SAMPLES / "semantic_kitti"), str(tmp_path / f"run{attempt}")]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+        assert "IDENTICAL False" not in r.stdout and "MOVED False" not in r.stdout, r.stdout
+        if attempt == 0 and _killed_by_signal(r) and "IDENTICAL" not in r.stdout:
+            continue
+        break
     assert r.returncode == 0, r.stderr[-3000:]
     assert "IDENTICAL True MOVED True" in r.stdout, r.stdout + r.stderr[-2000:]
 
