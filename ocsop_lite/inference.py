@@ -150,44 +150,56 @@ def evaluate_detection(model, dataset, collate, cfg: Config, *, device="cpu") ->
 
 
 @torch.no_grad()
-def depth_absrel(model, dataset, collate, cfg: Config, *, device="cpu") -> dict:
-    """AbsRel = mean |d_hat - d| / d of the depth the model lifts, over the pixels whose
-    rendered / measured depth d lies in [depth_min, depth_max), pooled over the frames.
+def depth_estimate(model, batch, cfg: Config) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
+    """(estimate, reference, ok, source) of one batch, the pixels ``depth_absrel`` scores.
 
-    Settings I-III: the EDD's expected depth sum_k p_k centre_k at its finest lifting scale
-    (lite: stride 2), against the depth min-pooled to that size (as the depth loss sees it).
-    Setting IV: its external depth (``ext_depth``, else ``lifting.noisy_depth`` of the
-    rendered depth) against the rendered depth, at the network input size.
-    Returns {"absrel", "n_pixels", "source", "size"}; absrel NaN without any depth."""
+    estimate, reference (B, h, w); ok (B, h, w) bool: the reference lies in [depth_min,
+    depth_max) and the estimate is positive.  Settings I-III: the EDD's expected depth
+    sum_k p_k centre_k at its finest lifting scale against the depth min-pooled to that size
+    (as the depth loss sees it); setting IV: its external depth (``ext_depth``, else
+    ``lifting.noisy_depth`` of the rendered depth) against the rendered depth.  ``batch`` is on
+    the model's device and holds ``depth``; the model is used as it is (call ``eval()``)."""
     from .losses import pool_depth_min
     from .model.lifting import depth_bin_centres, noisy_depth
     from .model.ocsop import frame_seed
-    from .runtime import autocast, move_batch
+    from .runtime import autocast
 
     e = cfg.edd
+    if model.edd is not None:
+        with autocast(batch["img"].device, cfg.train.bf16):
+            logits = model.edd(batch["img"])[0][0].float()                          # (B, D, h, w) finest scale
+        centres = depth_bin_centres(d_min=e.depth_min, d_max=e.depth_max, num_bins=logits.shape[1],
+                                    spacing=e.depth_spacing).to(logits)              # (D,)
+        est = (logits.softmax(1) * centres[None, :, None, None]).sum(1)              # (B, h, w)
+        ref = pool_depth_min(batch["depth"], tuple(est.shape[1:]))                   # (B, h, w)
+        source = "EDD expected depth"
+    else:
+        ref = batch["depth"]                                                          # (B, H, W)
+        if "ext_depth" in batch:
+            est, source = batch["ext_depth"], "ext_depth"
+        else:
+            metas = batch.get("meta") or [None] * ref.shape[0]
+            seeds = [frame_seed(m, b) for b, m in enumerate(metas)]                    # as OCSOP.lift
+            est, source = noisy_depth(ref, seeds=seeds, **model.pl_noise), "noisy_depth (synthetic external)"
+    ok = (ref >= e.depth_min) & (ref < e.depth_max) & (est > 0)
+    return est, ref, ok, source
+
+
+@torch.no_grad()
+def depth_absrel(model, dataset, collate, cfg: Config, *, device="cpu") -> dict:
+    """AbsRel = mean |d_hat - d| / d of the depth the model lifts, over the pixels whose
+    rendered / measured depth d lies in [depth_min, depth_max), pooled over the frames
+    (``depth_estimate`` says which estimate and which reference, per setting).
+    Returns {"absrel", "n_pixels", "source", "size"}; absrel NaN without any depth."""
+    from .runtime import move_batch
+
     model.eval()
     num, n, size, source = 0.0, 0, None, None
     for batch in iterate(dataset, collate):
         batch = move_batch(batch, torch.device(device))
         if not bool(torch.as_tensor(batch.get("has_depth", False)).any()):
             continue
-        if model.edd is not None:
-            with autocast(batch["img"].device, cfg.train.bf16):
-                logits = model.edd(batch["img"])[0][0].float()                      # (B, D, h, w) finest scale
-            centres = depth_bin_centres(d_min=e.depth_min, d_max=e.depth_max, num_bins=logits.shape[1],
-                                        spacing=e.depth_spacing).to(logits)          # (D,)
-            est = (logits.softmax(1) * centres[None, :, None, None]).sum(1)          # (B, h, w)
-            ref = pool_depth_min(batch["depth"], tuple(est.shape[1:]))               # (B, h, w)
-            source = "EDD expected depth"
-        else:
-            ref = batch["depth"]                                                      # (B, H, W)
-            if "ext_depth" in batch:
-                est, source = batch["ext_depth"], "ext_depth"
-            else:
-                metas = batch.get("meta") or [None] * ref.shape[0]
-                seeds = [frame_seed(m, b) for b, m in enumerate(metas)]                # as OCSOP.lift
-                est, source = noisy_depth(ref, seeds=seeds, **model.pl_noise), "noisy_depth (synthetic external)"
-        ok = (ref >= e.depth_min) & (ref < e.depth_max) & (est > 0)
+        est, ref, ok, source = depth_estimate(model, batch, cfg)
         num += float(((est - ref).abs() / ref.clamp(min=1e-6))[ok].sum())
         n += int(ok.sum())
         size = tuple(est.shape[1:])

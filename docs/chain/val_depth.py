@@ -35,9 +35,7 @@ from ocsop_lite.data.synthetic.cameras import camera_for_sequence  # noqa: E402
 from ocsop_lite.data.synthetic.frame import generate_frame  # noqa: E402
 from ocsop_lite.data.synthetic.writer import VAL_INDEX_OFFSET, VAL_SEQUENCE  # noqa: E402
 from ocsop_lite.experiments import datasets  # noqa: E402
-from ocsop_lite.inference import depth_absrel  # noqa: E402
-from ocsop_lite.losses import pool_depth_min  # noqa: E402
-from ocsop_lite.model.lifting import depth_bin_centres  # noqa: E402
+from ocsop_lite.inference import depth_absrel, depth_estimate  # noqa: E402
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -48,15 +46,9 @@ BANDS = ((2.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 52.0))
 
 
 def pixels(model, cfg, item):
-    """(estimate, reference) of the pixels that count (1-D tensors), as ``depth_absrel``."""
-    e = cfg.edd
-    with torch.no_grad():
-        logits = model.edd(item["img"][None])[0][0].float()                               # (1, D, h, w)
-    centres = depth_bin_centres(d_min=e.depth_min, d_max=e.depth_max, num_bins=logits.shape[1],
-                                spacing=e.depth_spacing)                                  # (D,)
-    est = (logits.softmax(1) * centres[None, :, None, None]).sum(1)[0]                   # (h, w)
-    ref = pool_depth_min(item["depth"][None], tuple(est.shape))[0]                       # (h, w)
-    ok = (ref >= e.depth_min) & (ref < e.depth_max) & (est > 0)
+    """(estimate, reference) of the pixels that count (1-D tensors): ``depth_estimate``, the
+    readout ``depth_absrel`` pools."""
+    est, ref, ok, _ = depth_estimate(model, D.collate([item]), cfg)                     # (1, h, w) each
     return est[ok], ref[ok]
 
 
