@@ -1,9 +1,19 @@
 """What the run-summary scripts of docs/chain (stage2_budget.py, det_reuse.py, total_budget.py)
 share: records of an arm by seed, mean / sample std over seeds, paired differences by the
-ablation's rule (``report_tables.paired_difference``).  Each script picks its own figures."""
+ablation's rule (``report_tables.paired_difference``), and ``scores``, the figures that
+total_budget.py and stage3_budget.py report; the others pick their own."""
 import statistics as st
 
 from ocsop_lite.report_tables import paired_difference
+
+
+def scores(r) -> dict:
+    """Lite and official mIoU / mIoU_obj / mIoU_bg, official IoU and car IoU, depth AbsRel of a record."""
+    off, lite = r["official"]["all"], r["lite"]["all"]
+    return {"lite miou": lite["miou"], "lite miou_obj": lite["miou_obj"], "lite miou_bg": lite["miou_bg"],
+            "official iou": off["iou"], "official miou": off["miou"], "official miou_obj": off["miou_obj"],
+            "official miou_bg": off["miou_bg"], "official car": off["per_class"]["car"],
+            "depth absrel": r["depth"]["absrel"]}
 
 
 def by_seed(docs, arm) -> dict:

@@ -20,7 +20,7 @@ changes no batch: III (=SSC) of seed 0 made that way (RUNT/check_w1) scores exac
 import json
 import sys
 
-from runs import by_seed, paired, summary
+from runs import by_seed, paired, scores, summary
 
 args = sys.argv[1:]
 check = None
@@ -33,12 +33,7 @@ base = [json.load(open(p)) for p in args[:cut]]
 total = [json.load(open(p)) for p in args[cut + 1:]]
 
 
-def figures(r):
-    off, lite = r["official"]["all"], r["lite"]["all"]
-    return {"lite miou": lite["miou"], "lite miou_obj": lite["miou_obj"], "lite miou_bg": lite["miou_bg"],
-            "official iou": off["iou"], "official miou": off["miou"], "official miou_obj": off["miou_obj"],
-            "official miou_bg": off["miou_bg"], "official car": off["per_class"]["car"],
-            "depth absrel": r["depth"]["absrel"]}
+figures = scores
 
 
 I, III, TOT = by_seed(base, "I"), by_seed(base, "III (=SSC)"), by_seed(total, "III (=total)")

@@ -1,0 +1,64 @@
+"""Section 6's next lever: a stage 3 twice as long (400 joint steps instead of 200), the paper's
+proportion (its stage 3 has twice stage 1's epochs, 10 against 5), with every arm's budget
+following the protocol's rule: I 200 / 500 / 400, III (=SSC) continued for I's 400 stage-3
+steps, III (=total) continued for I's 900 steps after stage 1.  Prints one JSON object.
+
+    python -m ocsop_lite ablation --data DATA --out RUN3/seedS --seeds 1 --first-seed S --stream \\
+        --threads 1 --resume --arms I "III (=SSC)" "III (=total)" "I (no fusion)" "I (GT boxes)" \\
+        --set train.steps=200,500,400
+    python docs/chain/stage3_budget.py docs/ablation/ablation.json -- RUN3/seed*/ablation.json
+
+RUN3/seedS resumes a copy of the shipped ablation's stage 1 of seed S (the same weights: every
+arm's start_sha256 is checked equal to the shipped ablation's), so I's stage 2 (500 steps, the
+same streamed scenes) is the shipped one's again (checked: the detection figures after stage 2
+are equal) and the two budgets differ only in what follows stage 2.  One training thread, the
+stream in one worker process, as the shipped ablation's command now runs (the figures are the
+same as in-process: total_budget.json's ``worker_check``).  Paired differences follow the
+ablation's rule (``report_tables.paired_difference``)."""
+import json
+import sys
+
+from runs import by_seed, paired, scores, summary
+
+args = sys.argv[1:]
+cut = args.index("--")
+base = [json.load(open(p)) for p in args[:cut]]
+new = [json.load(open(p)) for p in args[cut + 1:]]
+
+
+figures = scores
+
+
+def detection(r, when):
+    d = (r.get("detection") or {}).get(when)
+    return None if d is None else {"candidate recall": d["candidate_recall"], "car bev ap loose": d["car_bev_ap_loose"]}
+
+
+ARMS = ("I", "III (=SSC)", "III (=total)", "I (no fusion)", "I (GT boxes)")
+B = {a: by_seed(base, a) for a in ARMS}
+N = {a: by_seed(new, a) for a in ARMS}
+seeds = sorted(N["I"])
+assert all(s in B[a] and s in N[a] for a in ARMS for s in seeds)
+out = {"seeds": seeds, "steps": {"shipped": base[0]["steps"], "stage 3 x2": new[0]["steps"]},
+       "same_start_weights": all(N[a][s]["start_sha256"] == B[a][s]["start_sha256"]
+                                 for a in ("I", "III (=SSC)", "III (=total)") for s in seeds),
+       "same_after_stage2": all(detection(N["I"][s], "after_stage2") == detection(B["I"][s], "after_stage2")
+                                for s in seeds),
+       "arms": {}, "detection": {}, "paired": {}}
+for a in ARMS:
+    out["arms"][a] = {"shipped": summary([B[a][s] for s in seeds], figures),
+                      "stage 3 x2": summary([N[a][s] for s in seeds], figures)}
+    if a in ("III (=SSC)", "III (=total)", "I"):
+        out["arms"][a]["train seconds, stage 3 x2"] = [N[a][s]["train_seconds"] for s in seeds]
+for name, runs in (("shipped", B), ("stage 3 x2", N)):
+    out["detection"][name] = {when: {k: [detection(runs["I"][s], when)[k] for s in seeds]
+                                     for k in ("candidate recall", "car bev ap loose")}
+                              for when in ("after_stage2", "after_stage3")}
+pairs = (("I - III (=SSC)", N["I"], N["III (=SSC)"]), ("I - III (=total)", N["I"], N["III (=total)"]),
+         ("I - I (no fusion)", N["I"], N["I (no fusion)"]), ("I (GT boxes) - I", N["I (GT boxes)"], N["I"]),
+         ("I (stage 3 x2) - I (shipped)", N["I"], B["I"]),
+         ("III (=SSC) (400) - III (=SSC) (200)", N["III (=SSC)"], B["III (=SSC)"]),
+         ("III (=total) (900) - III (=total) (700)", N["III (=total)"], B["III (=total)"]))
+for name, a, b in pairs:
+    out["paired"][name] = paired([a[s] for s in seeds], [b[s] for s in seeds], figures)
+print(json.dumps(out, indent=1))
