@@ -6,7 +6,13 @@ steps, III (=total) continued for I's 900 steps after stage 1.  Prints one JSON 
     python -m ocsop_lite ablation --data DATA --out RUN3/seedS --seeds 1 --first-seed S --stream \\
         --threads 1 --resume --arms I "III (=SSC)" "III (=total)" "I (no fusion)" "I (GT boxes)" \\
         --set train.steps=200,500,400
-    python docs/chain/stage3_budget.py docs/ablation/ablation.json -- RUN3/seed*/ablation.json
+    python docs/chain/stage3_budget.py docs/ablation/ablation.json [BASE/seed*/ablation.json] -- \
+        RUN3/seed*/ablation.json [RUN3M/seed*/ablation.json]
+
+BASE: the shipped protocol's I and III (=SSC) for more seeds (stage3_choices.py's); RUN3M: this
+budget's I, III (=SSC) and the diagnostics for those seeds.  The main block is over the seeds
+that have every arm in both budgets (0-2); ``more seeds`` gives each figure over all the seeds
+it has.
 
 RUN3/seedS resumes a copy of the shipped ablation's stage 1 of seed S (the same weights: every
 arm's start_sha256 is checked equal to the shipped ablation's), so I's stage 2 (500 steps, the
@@ -37,8 +43,9 @@ def detection(r, when):
 ARMS = ("I", "III (=SSC)", "III (=total)", "I (no fusion)", "I (GT boxes)")
 B = {a: by_seed(base, a) for a in ARMS}
 N = {a: by_seed(new, a) for a in ARMS}
-seeds = sorted(N["I"])
-assert all(s in B[a] and s in N[a] for a in ARMS for s in seeds)
+seeds_all = sorted(N["I"])
+seeds = [s for s in seeds_all if all(s in B[a] and s in N[a] for a in ARMS)]     # every arm in both budgets
+assert seeds
 out = {"seeds": seeds, "steps": {"shipped": base[0]["steps"], "stage 3 x2": new[0]["steps"]},
        "same_start_weights": all(N[a][s]["start_sha256"] == B[a][s]["start_sha256"]
                                  for a in ("I", "III (=SSC)", "III (=total)") for s in seeds),
@@ -61,4 +68,22 @@ pairs = (("I - III (=SSC)", N["I"], N["III (=SSC)"]), ("I - III (=total)", N["I"
          ("III (=total) (900) - III (=total) (700)", N["III (=total)"], B["III (=total)"]))
 for name, a, b in pairs:
     out["paired"][name] = paired([a[s] for s in seeds], [b[s] for s in seeds], figures)
+# seeds beyond the complete ones (BASE runs with only some arms): each figure over the seeds it has
+more = {"arms": {}, "paired": {}}
+for a in ARMS:
+    for tag, runs in (("shipped", B), ("stage 3 x2", N)):
+        s_a = [s for s in seeds_all if s in runs[a]]
+        if len(s_a) > len(seeds):
+            more["arms"][f"{a}, {tag}"] = {"seeds": s_a, **summary([runs[a][s] for s in s_a], figures)}
+for name, a, b in pairs:
+    s_p = [s for s in seeds_all if s in a and s in b]
+    if len(s_p) > len(seeds):
+        more["paired"][name] = {"seeds": s_p, **paired([a[s] for s in s_p], [b[s] for s in s_p], figures)}
+if more["arms"] or more["paired"]:
+    s_c = [s for s in seeds_all if s in B["I"]]
+    more["same_start_weights"] = all(N[a][s]["start_sha256"] == B[a][s]["start_sha256"]
+                                     for a in ("I", "III (=SSC)") for s in s_c if s in B[a] and s in N[a])
+    more["same_after_stage2"] = all(detection(N["I"][s], "after_stage2") == detection(B["I"][s], "after_stage2")
+                                    for s in s_c)
+    out["more seeds"] = more
 print(json.dumps(out, indent=1))
