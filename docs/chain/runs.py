@@ -1,7 +1,8 @@
 """What the run-summary scripts of docs/chain (stage2_budget.py, det_reuse.py, total_budget.py)
 share: records of an arm by seed, mean / sample std over seeds, paired differences by the
-ablation's rule (``report_tables.paired_difference``), and ``scores``, the figures that
-total_budget.py and stage3_budget.py report; the others pick their own."""
+ablation's rule (``report_tables.paired_difference``), ``scores``, the figures that
+total_budget.py and stage3_budget.py report (the others pick their own), and ``detection``,
+the detector's figures of a record that stage3_budget.py and stage3_choices.py compare."""
 import statistics as st
 
 from ocsop_lite.report_tables import paired_difference
@@ -14,6 +15,13 @@ def scores(r) -> dict:
             "official iou": off["iou"], "official miou": off["miou"], "official miou_obj": off["miou_obj"],
             "official miou_bg": off["miou_bg"], "official car": off["per_class"]["car"],
             "depth absrel": r["depth"]["absrel"]}
+
+
+def detection(r, when) -> dict | None:
+    """Candidate recall and Car BEV AP (loose) of a record's detection ``when`` ("after_stage2" /
+    "after_stage3"), None where the record has none."""
+    d = (r.get("detection") or {}).get(when)
+    return None if d is None else {"candidate recall": d["candidate_recall"], "car bev ap loose": d["car_bev_ap_loose"]}
 
 
 def by_seed(docs, arm) -> dict:

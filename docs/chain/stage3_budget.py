@@ -24,7 +24,7 @@ ablation's rule (``report_tables.paired_difference``)."""
 import json
 import sys
 
-from runs import by_seed, paired, scores, summary
+from runs import by_seed, detection, paired, scores, summary
 
 args = sys.argv[1:]
 cut = args.index("--")
@@ -35,23 +35,27 @@ new = [json.load(open(p)) for p in args[cut + 1:]]
 figures = scores
 
 
-def detection(r, when):
-    d = (r.get("detection") or {}).get(when)
-    return None if d is None else {"candidate recall": d["candidate_recall"], "car bev ap loose": d["car_bev_ap_loose"]}
-
-
 ARMS = ("I", "III (=SSC)", "III (=total)", "I (no fusion)", "I (GT boxes)")
 B = {a: by_seed(base, a) for a in ARMS}
 N = {a: by_seed(new, a) for a in ARMS}
 seeds_all = sorted(N["I"])
 seeds = [s for s in seeds_all if all(s in B[a] and s in N[a] for a in ARMS)]     # every arm in both budgets
 assert seeds
+
+
+def same_start(arms, ss):
+    """The arms' start weights equal in both budgets, on the seeds of ``ss`` that have them."""
+    return all(N[a][s]["start_sha256"] == B[a][s]["start_sha256"] for a in arms for s in ss if s in B[a] and s in N[a])
+
+
+def same_after_stage2(ss):
+    """I's detection figures after stage 2 equal in both budgets (the same stage 2)."""
+    return all(detection(N["I"][s], "after_stage2") == detection(B["I"][s], "after_stage2") for s in ss)
+
+
 out = {"seeds": seeds, "steps": {"shipped": base[0]["steps"], "stage 3 x2": new[0]["steps"]},
-       "same_start_weights": all(N[a][s]["start_sha256"] == B[a][s]["start_sha256"]
-                                 for a in ("I", "III (=SSC)", "III (=total)") for s in seeds),
-       "same_after_stage2": all(detection(N["I"][s], "after_stage2") == detection(B["I"][s], "after_stage2")
-                                for s in seeds),
-       "arms": {}, "detection": {}, "paired": {}}
+       "same_start_weights": same_start(("I", "III (=SSC)", "III (=total)"), seeds),
+       "same_after_stage2": same_after_stage2(seeds), "arms": {}, "detection": {}, "paired": {}}
 for a in ARMS:
     out["arms"][a] = {"shipped": summary([B[a][s] for s in seeds], figures),
                       "stage 3 x2": summary([N[a][s] for s in seeds], figures)}
@@ -81,9 +85,7 @@ for name, a, b in pairs:
         more["paired"][name] = {"seeds": s_p, **paired([a[s] for s in s_p], [b[s] for s in s_p], figures)}
 if more["arms"] or more["paired"]:
     s_c = [s for s in seeds_all if s in B["I"]]
-    more["same_start_weights"] = all(N[a][s]["start_sha256"] == B[a][s]["start_sha256"]
-                                     for a in ("I", "III (=SSC)") for s in s_c if s in B[a] and s in N[a])
-    more["same_after_stage2"] = all(detection(N["I"][s], "after_stage2") == detection(B["I"][s], "after_stage2")
-                                    for s in s_c)
+    more["same_start_weights"] = same_start(("I", "III (=SSC)"), s_c)
+    more["same_after_stage2"] = same_after_stage2(s_c)
     out["more seeds"] = more
 print(json.dumps(out, indent=1))

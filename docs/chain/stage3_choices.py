@@ -23,7 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-from runs import by_seed, paired, scores, summary
+from runs import by_seed, detection, paired, scores, summary
 
 args = sys.argv[1:]
 cut = args.index("--")
@@ -33,11 +33,6 @@ VARIANTS = {"det0": "detection terms off in stage 3 (loss.det_stage3=0)",
             "mix0": "no ground-truth boxes in the fusion (fusion.gt_mix_prob=0)",
             "paper": "the paper's literal stage 3: both off"}
 runs = {v: [json.load(open(p)) for p in sorted((root / v).glob("seed*/ablation.json"))] for v in VARIANTS}
-
-
-def detection(r, when):
-    d = r["detection"][when]
-    return {"candidate recall": d["candidate_recall"], "car bev ap loose": d["car_bev_ap_loose"]}
 
 
 def figures(r):
