@@ -22,6 +22,15 @@ The policy (we chose it from that measurement; the paper has nothing to say here
     other core. ``full`` keeps every free CPU.  ``bench --preset lite`` follows the same rule
     (it measures what a lite run gets; its ``full`` block uses the full preset's count).
 
+The native thread pools (``limit_native_pools``, measured in docs/benchmarks.md, "Data off the
+critical path"): torch's count does not reach numpy's OpenBLAS or OpenCV, which start a thread
+per CPU of their own. In the synthetic stream's DataLoader worker they took 17 % more CPU than
+the one core the worker is given (12 lite frames: 9.1 against 7.8 CPU seconds, in the same wall
+time), CPU the training process on the other core was waiting for. ``configure`` limits both to
+the intra-op count, and every DataLoader worker of ``training.batches`` to one (as torch does
+for its own ops there). The numbers do not change: 16 streamed lite frames and 2 full-size
+frames came out byte for byte the same with one BLAS thread and with two.
+
 The allocator (``tune_allocator``, measured in docs/benchmarks.md, "Allocator"): glibc hands every
 block above its mmap threshold (dynamic, from 128 KiB) to the kernel and back on free, so each lite
 forward maps, zero-fills and unmaps its 2-21 MiB activations again. ``OCSOP_MALLOC=reuse`` (the
@@ -90,14 +99,36 @@ def choose_threads(requested: int | None = None, cap: int | None = None) -> tupl
 
 
 def configure(requested: int | None = None, cap: int | None = None) -> dict:
-    """Apply the policy to torch (imported here); returns what was chosen, for logs and JSON."""
+    """Apply the policy to torch (imported here) and to the native pools (``limit_native_pools``);
+    returns what was chosen, for logs and JSON."""
     apply_wait_policy()
     import torch
 
     n, source = choose_threads(requested, cap)
     torch.set_num_threads(n)
     return {"threads": torch.get_num_threads(), "source": source,
-            "wait_policy": os.environ.get(WAIT_POLICY_ENV, "")}
+            "wait_policy": os.environ.get(WAIT_POLICY_ENV, ""), "native_pools": limit_native_pools(n)}
+
+
+def limit_native_pools(n: int) -> dict:
+    """Limit numpy's BLAS (every loaded BLAS library, through threadpoolctl) and OpenCV's
+    ``parallel_for`` to ``n`` threads; returns {pool: threads now} for logs and JSON (module
+    docstring).  torch's own pool is ``torch.set_num_threads``'s."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"native thread pools: expected a thread count >= 1, got {n!r}")
+    import cv2
+    import threadpoolctl
+
+    threadpoolctl.threadpool_limits(limits=n, user_api="blas")         # stays in force (not a with-block)
+    cv2.setNumThreads(n)
+    blas = [p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
+    return {"blas": max(blas) if blas else None, "opencv": cv2.getNumThreads()}
+
+
+def worker_init(worker_id: int) -> None:
+    """``DataLoader(worker_init_fn=...)``: one thread for the native pools of a worker process
+    (torch already runs its own ops there on one)."""
+    limit_native_pools(1)
 
 
 MALLOC_ENV = "OCSOP_MALLOC"

@@ -59,6 +59,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from . import threads
 from .checkpoint import load_checkpoint, load_into, restore_rng, save_checkpoint
 from .config import Config
 from .config import setting as setting_spec
@@ -214,7 +215,8 @@ def batches(dataset, batch_size: int, seed: int, stage: int, start_step: int, co
     gen = torch.Generator().manual_seed((seed * 1000 + stage * 100) * 100_003 + start_step)
     stream = hasattr(dataset, "step_batches")
     opts = dict(num_workers=num_workers, pin_memory=pin, generator=gen,
-                prefetch_factor=(STREAM_PREFETCH if stream else 2) if num_workers else None)
+                prefetch_factor=(STREAM_PREFETCH if stream else 2) if num_workers else None,
+                worker_init_fn=threads.worker_init if num_workers else None)   # one native thread a worker
     if stream:
         source = dataset.step_batches(batch_size, collate, stage=stage, start_step=start_step, rank=rank, world=world)
         expect = start_step

@@ -538,6 +538,71 @@ def test_intersect_matches_ray_march():
                 assert not np.isfinite(t[k]) or np.isclose(np.abs(O + t[k] * D[k]).max(), 1.0, atol=1e-2)
 
 
+def test_hit_t_and_local_normals_are_intersect_split_in_two():
+    """The casts ask hit_t for t and local_normals for the winners' normals only: bit for bit
+    intersect's t and its rows, for one origin and per-ray origins, float32 and float64, with
+    rays that miss, graze a face and run parallel to an axis."""
+    rng = np.random.default_rng(3)
+    for dtype in (np.float32, np.float64):
+        for kind in (SH.BOX, SH.CYLINDER, SH.ELLIPSOID):
+            for O in (np.array([-3.0, 0.4, 1.5], dtype), rng.uniform(-3, 3, (400, 3)).astype(dtype)):
+                if O.ndim == 2:
+                    O[np.abs(O).max(axis=1) < 1.2] = 2.5                      # origins outside the shape
+                D = (rng.uniform(-1.3, 1.3, (400, 3)) - O).astype(dtype)     # most rays aimed at the shape
+                D[:40, 0] = 0.0                                              # parallel to a face
+                D[40:60, 2] = 0.0
+                t, nl = R.intersect(kind, O, D)
+                assert np.array_equal(R.hit_t(kind, O, D), t)
+                assert np.isfinite(t).sum() > 20
+                for sel in (np.isfinite(t), np.flatnonzero(rng.random(400) < 0.3)):
+                    got = R.local_normals(kind, O, D, t, sel)
+                    assert got.dtype == nl.dtype and np.array_equal(got, nl[sel], equal_nan=True), (kind, dtype, O.ndim)
+                if kind == SH.BOX:                                           # the column-wise slabs
+                    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                        tn, tf = R._slabs(O, D)[:2]
+                        tn2, tf2 = R._slab_interval(O, D)
+                    assert np.array_equal(tn, tn2, equal_nan=True) and np.array_equal(tf, tf2, equal_nan=True)
+
+
+def test_ray_bins_cell_ranges_match_query():
+    """RayBins.cell_ranges (every rectangle at once, with a summed-area count) gives query's
+    cells and the number of rays in them; cells() of those ranges is query's answer."""
+    rng = np.random.default_rng(5)
+    keys = rng.uniform(-3, 9, (3000, 2))
+    bins = R.RayBins(keys, (-2.0, -1.0), (8.0, 7.5), 0.7)
+    a0 = rng.uniform(-5, 10, 300)
+    b0 = rng.uniform(-5, 10, 300)
+    a1, b1 = a0 + rng.uniform(-1, 4, 300), b0 + rng.uniform(-1, 4, 300)
+    i0, i1, j0, j1, count = bins.cell_ranges(a0, a1, b0, b1)
+    assert (count == 0).sum() > 10 and (count > 0).sum() > 100
+    for p in range(300):
+        ref = bins.query(a0[p], a1[p], b0[p], b1[p])
+        got = bins.cells(int(i0[p]), int(i1[p]), int(j0[p]), int(j1[p]))
+        assert np.array_equal(got, ref) and count[p] == len(ref), p
+        inside = ((keys[:, 0] >= a0[p]) & (keys[:, 0] <= a1[p]) & (keys[:, 1] >= b0[p]) & (keys[:, 1] <= b1[p])
+                  & (keys[:, 0] >= -2.0) & (keys[:, 1] >= -1.0) & (keys[:, 0] <= 8.0) & (keys[:, 1] <= 7.5))   # binned
+        assert set(np.flatnonzero(inside)) <= set(ref.tolist())               # a superset of the rays inside
+
+
+def test_points_to_flat_index_matches_a_per_point_loop():
+    rng = np.random.default_rng(9)
+    dims, size, origin = (20, 12, 6), 0.4, (1.0, -2.4, -1.2)
+    pts = rng.uniform((0.0, -3.0, -1.6), (9.5, 3.0, 1.6), (2000, 3))                # about half inside
+    pts[:5] = np.nan
+    pts[5:10] = np.inf
+    pts[10] = [1.0, -2.4, -1.2]                                               # the first voxel's corner
+    pts[11] = [1.0 + 20 * 0.4, 0.0, 0.0]                                      # just outside in x
+    ref = []
+    for p in pts:
+        if not np.all(np.isfinite(p)):
+            continue
+        ijk = [math.floor((p[a] - origin[a]) / size) for a in range(3)]
+        if all(0 <= ijk[a] < dims[a] for a in range(3)):
+            ref.append((ijk[0] * dims[1] + ijk[1]) * dims[2] + ijk[2])
+    got = V.points_to_flat_index(pts, dims, size, origin)
+    assert got.dtype == np.int64 and got.tolist() == ref and len(ref) > 100 and ref[0] == 0
+
+
 def test_culled_cast_equals_brute_force():
     rng = np.random.default_rng(1)
     prims = _random_prims(rng, 25)

@@ -98,3 +98,48 @@ def test_cli_caps_every_lite_command_bench_included(monkeypatch):
     for argv in (["bench", "--preset", "lite", "--reps", "0"], ["bench", "--preset", "full", "--reps", "0"]):
         assert main(argv) == 2                                            # refused after the policy was applied
     assert seen == [T.LITE_THREADS, None]
+
+
+_POOLS_PROBE = r"""
+import json
+import cv2, numpy as np, threadpoolctl, torch
+from ocsop_lite import threads
+from ocsop_lite.training import batches
+
+def pools():
+    blas = sorted({p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"})
+    return {"blas": blas, "opencv": cv2.getNumThreads(), "torch": torch.get_num_threads()}
+
+class Probe(torch.utils.data.Dataset):
+    def __len__(self):
+        return 4
+    def __getitem__(self, i):
+        return pools()
+
+before = pools()
+chosen = threads.configure(2)
+after = pools()
+_, item = next(batches(Probe(), 1, seed=0, stage=1, start_step=0, collate=lambda items: items[0], num_workers=1))
+print(json.dumps({"before": before, "chosen": chosen["native_pools"], "after": after, "worker": item}))
+"""
+
+
+def test_native_pools_follow_the_policy_and_workers_get_one():
+    """configure(n) limits numpy's BLAS and OpenCV to n threads (they start one per CPU of their
+    own), and a DataLoader worker of training.batches runs them on one, as torch's own ops."""
+    import json
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    r = subprocess.run([sys.executable, "-c", _POOLS_PROBE], capture_output=True, text=True, cwd=REPO, env=env,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["chosen"] == {"blas": 2, "opencv": 2}
+    assert got["after"]["blas"] == [2] and got["after"]["opencv"] == 2 and got["after"]["torch"] == 2
+    assert got["worker"] == {"blas": [1], "opencv": 1, "torch": 1}
+
+
+def test_native_pools_refuse_a_bad_count():
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="native thread pools: expected a thread count >= 1"):
+            T.limit_native_pools(bad)

@@ -195,66 +195,121 @@ def lidar_rects(prims, viewpoint, n_cols: int = LIDAR_COLS) -> list[list[tuple[i
 
 
 # --------------------------------------------------------------------------- intersection
-def intersect(kind: int, O: np.ndarray, D: np.ndarray):
+def intersect(kind: int, O: np.ndarray, D: np.ndarray, *, normals: bool = True):
     """First hit of rays O + t D (local unit coordinates; D (n, 3); O (3,), one origin for all
     rays, or (n, 3), one per ray) with the unit shape.
 
     Returns t (n,) (inf where missed or behind) and the local normal (n, 3) (unnormalised,
-    meaningless where missed).  The ray origin is assumed outside the shape.
+    meaningless where missed; None without ``normals``).  The ray origin is assumed outside the
+    shape.  ``hit_t`` and ``local_normals`` are its two halves (the casts ask for the normals
+    of the winning rays only: every operation is elementwise, so the values are the same).
     """
+    t = hit_t(kind, O, D)
+    return t, (local_normals(kind, O, D, t) if normals else None)
+
+
+def hit_t(kind: int, O: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """The t (n,) of ``intersect`` (inf where missed or behind)."""
     Ox, Oy, Oz = O[..., 0], O[..., 1], O[..., 2]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         if kind == 0:                                                    # box: slabs
-            inv = 1.0 / D
-            t1 = (-1.0 - O) * inv
-            t2 = (1.0 - O) * inv
-            tmin = np.minimum(t1, t2)                                    # (n, 3)
-            tmax = np.maximum(t1, t2)
-            t0, t1_, t2_ = tmin[:, 0], tmin[:, 1], tmin[:, 2]            # axis reductions spelt out:
-            tn = np.maximum(np.maximum(t0, t1_), t2_)                    # numpy's reduce over a length-3
-            tf = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])   # axis is slow
-            hit = (tn <= tf) & (tn > 0)
-            t = np.where(hit, tn, np.inf)
+            tn, tf = _slab_interval(O, D)
+            return np.where((tn <= tf) & (tn > 0), tn, np.inf)
+        if kind == 1:                                                    # cylinder, axis = local z
+            return _cylinder(O, D, Ox, Oy, Oz)[0]
+        if O.ndim == 1:                                                  # ellipsoid: unit sphere
+            return _sphere(O, D, D @ O, float(O @ O) - 1.0)[0]
+        return _sphere(O, D, (D * O).sum(axis=1), (O * O).sum(axis=1) - 1.0)[0]
+
+
+def local_normals(kind: int, O: np.ndarray, D: np.ndarray, t: np.ndarray, sel=None) -> np.ndarray:
+    """The local normals (k, 3) of ``intersect`` for the rays ``sel`` (bool mask or indices into
+    D's rows; None: all), given ``hit_t``'s t of all the rays: computed from those rays alone,
+    with the operations ``intersect`` applies to every ray, so bit for bit its rows ``sel``."""
+    if sel is not None:
+        D, t = D[sel], t[sel]
+        if O.ndim == 2:
+            O = O[sel]
+    Ox, Oy, Oz = O[..., 0], O[..., 1], O[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if kind == 0:
+            _, _, t0, t1_, t2_ = _slabs(O, D)
             axis = np.where((t0 >= t1_) & (t0 >= t2_), 0, np.where(t1_ >= t2_, 1, 2))   # first argmax
             nrm = np.zeros_like(D)
             rows = np.arange(len(D))
             nrm[rows, axis] = -np.sign(D[rows, axis])
-            return t, nrm
-        if kind == 1:                                                    # cylinder, axis = local z
-            a = D[:, 0] ** 2 + D[:, 1] ** 2
-            b = Ox * D[:, 0] + Oy * D[:, 1]
-            c = Ox ** 2 + Oy ** 2 - 1.0
-            disc = b * b - a * c
-            ts = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
-            zs = Oz + ts * D[:, 2]
-            side = (disc >= 0) & (a > 0) & (ts > 0) & (np.abs(zs) <= 1.0)
-            t = np.where(side, ts, np.inf)
-            nrm = np.stack([Ox + ts * D[:, 0], Oy + ts * D[:, 1], np.zeros_like(ts)], axis=1)
-            outside = np.abs(Oz) > 1.0                                   # origin beyond a cap plane
-            if np.any(outside):
-                zc = np.where(Oz > 0, 1, -1).astype(O.dtype)
-                tc = (zc - Oz) / D[:, 2]
-                xc = Ox + tc * D[:, 0]
-                yc = Oy + tc * D[:, 1]
-                cap = outside & (tc > 0) & (xc * xc + yc * yc <= 1.0) & (tc < t)
-                t = np.where(cap, tc, t)
-                nrm[cap, :2] = 0.0
-                nrm[cap, 2] = np.broadcast_to(zc, t.shape)[cap]
-            return t, nrm
-        if O.ndim == 1:                                                  # ellipsoid: unit sphere
-            return _sphere(O, D, D @ O, float(O @ O) - 1.0)
-        return _sphere(O, D, (D * O).sum(axis=1), (O * O).sum(axis=1) - 1.0)
+            return nrm
+        if kind == 1:
+            return _cylinder(O, D, Ox, Oy, Oz, normals=True)[1]
+        return O + t[:, None] * D                                        # sphere: t is the final t
 
 
-def _sphere(O, D, b, c):
-    """``intersect`` for the unit sphere, given b = D . O and c = |O|^2 - 1 (per ray or one)."""
+def _slabs(O, D):
+    """Box slab entry / exit (tn, tf) and the per-axis entries (t0, t1, t2) of rays O + t D."""
+    inv = 1.0 / D
+    t1 = (-1.0 - O) * inv
+    t2 = (1.0 - O) * inv
+    tmin = np.minimum(t1, t2)                                            # (n, 3)
+    tmax = np.maximum(t1, t2)
+    t0, t1_, t2_ = tmin[:, 0], tmin[:, 1], tmin[:, 2]                    # axis reductions spelt out:
+    tn = np.maximum(np.maximum(t0, t1_), t2_)                            # numpy's reduce over a length-3
+    tf = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])      # axis is slow
+    return tn, tf, t0, t1_, t2_
+
+
+def _slab_interval(O, D):
+    """(tn, tf) of ``_slabs``, one axis at a time on contiguous (n,) columns (the same
+    operations on the same values in the same order: bit for bit ``_slabs``; 2-4x faster)."""
+    tn = tf = None
+    for ax in range(3):
+        inv = 1.0 / D[:, ax]
+        o = O[..., ax]
+        a = (-1.0 - o) * inv
+        b = (1.0 - o) * inv
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        if tn is None:
+            tn, tf = lo, hi
+        else:
+            np.maximum(tn, lo, out=tn)                                   # max(max(t0, t1), t2), as _slabs
+            np.minimum(tf, hi, out=tf)
+    return tn, tf
+
+
+def _cylinder(O, D, Ox, Oy, Oz, normals: bool = False):
+    """Unit cylinder (axis = local z): t (n,) and, with ``normals``, the local normals (n, 3)."""
+    a = D[:, 0] ** 2 + D[:, 1] ** 2
+    b = Ox * D[:, 0] + Oy * D[:, 1]
+    c = Ox ** 2 + Oy ** 2 - 1.0
+    disc = b * b - a * c
+    ts = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+    zs = Oz + ts * D[:, 2]
+    side = (disc >= 0) & (a > 0) & (ts > 0) & (np.abs(zs) <= 1.0)
+    t = np.where(side, ts, np.inf)
+    nrm = np.stack([Ox + ts * D[:, 0], Oy + ts * D[:, 1], np.zeros_like(ts)], axis=1) if normals else None
+    outside = np.abs(Oz) > 1.0                                           # origin beyond a cap plane
+    if np.any(outside):
+        zc = np.where(Oz > 0, 1, -1).astype(O.dtype)
+        tc = (zc - Oz) / D[:, 2]
+        xc = Ox + tc * D[:, 0]
+        yc = Oy + tc * D[:, 1]
+        cap = outside & (tc > 0) & (xc * xc + yc * yc <= 1.0) & (tc < t)
+        t = np.where(cap, tc, t)
+        if normals:
+            nrm[cap, :2] = 0.0
+            nrm[cap, 2] = np.broadcast_to(zc, t.shape)[cap]
+    return t, nrm
+
+
+def _sphere(O, D, b, c, normals: bool = False):
+    """``intersect`` for the unit sphere, given b = D . O and c = |O|^2 - 1 (per ray or one):
+    t (n,) and, with ``normals``, the local normals (n, 3)."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         a = (D * D).sum(axis=1)
         disc = b * b - a * c
         t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
         hit = (disc >= 0) & (t > 0)
         t = np.where(hit, t, np.inf)
-        return t, O + t[:, None] * D
+        return t, (O + t[:, None] * D if normals else None)
 
 
 def _hits_of_pairs(prims, O32, ray_parts, dir_parts, pair_prim):
@@ -262,10 +317,12 @@ def _hits_of_pairs(prims, O32, ray_parts, dir_parts, pair_prim):
 
     Pair i tests rays ``ray_parts[i]`` (k_i,) with local directions ``dir_parts[i]`` (k_i, 3)
     against primitive ``pair_prim[i]`` whose local ray origin is ``O32[pair_prim[i]]`` (float32).
-    Returns one (ray, pair, t, local normal) tuple per kind: (m,), (m,) pair index, (m,) float32,
-    (m, 3), the kind's pairs' rays concatenated in pair order.  Bit for bit what ``intersect``
-    gives pair by pair: every operation is elementwise, except the sphere's D . O, which stays
-    one product per pair (a matrix-vector product rounds differently from an elementwise sum)."""
+    Returns one (ray, pair, t, kind, O, D) tuple per kind: (m,), (m,) pair index, (m,) float32,
+    the kind, (m, 3) per-ray local origins and directions (``local_normals`` of the winners
+    from them), the kind's pairs' rays concatenated in pair order.  Bit for bit what
+    ``intersect`` gives pair by pair: every operation is elementwise, except the sphere's D . O,
+    which stays one product per pair (a matrix-vector product rounds differently from an
+    elementwise sum)."""
     pair_prim = np.asarray(pair_prim, np.int64)
     pair_kind = prims.kind[pair_prim]
     out = []
@@ -279,10 +336,10 @@ def _hits_of_pairs(prims, O32, ray_parts, dir_parts, pair_prim):
         if k == 2:
             b = np.concatenate([dir_parts[i] @ O32[pair_prim[i]] for i in pairs])
             c = np.array([float(O32[p] @ O32[p]) - 1.0 for p in pair_prim[pairs]]).astype(np.float32)
-            t, nl = _sphere(O, D, b, np.repeat(c, sizes))
+            t, _ = _sphere(O, D, b, np.repeat(c, sizes))
         else:
-            t, nl = intersect(int(k), O, D)
-        out.append((ray, pair, t, nl))
+            t = hit_t(int(k), O, D)
+        out.append((ray, pair, t, int(k), O, D))
     return out
 
 
@@ -309,7 +366,8 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         if len(rays[i]) <= big:
             small.append(i)
             continue
-        tt, nl = intersect(int(prims.kind[n]), O32[n], local[i])
+        kind = int(prims.kind[n])
+        tt = hit_t(kind, O32[n], local[i])
         if masks:
             seen[i] = np.isfinite(tt)
         ray = rays[i]
@@ -321,19 +379,19 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         pid[w] = n
         cur[w] = i
         if nrm is not None:
-            nrm[w] = _world_normals(nl[win], A[n])
+            nrm[w] = _world_normals(local_normals(kind, O32[n], local[i], tt, win), A[n])
     if not small:
         return seen
     small = np.asarray(small, np.int64)
     hits = _hits_of_pairs(prims, O32, [rays[i] for i in small], [local[i] for i in small], pair_prim[small])
     tmin = np.full(len(t), np.inf, np.float32)
-    for ray, _, tt, _ in hits:
+    for ray, _, tt, *_ in hits:
         np.minimum.at(tmin, ray, tt)
-    best = [np.flatnonzero(tt == tmin[ray]) for ray, _, tt, _ in hits]            # at the small pairs' minimum
+    best = [np.flatnonzero(tt == tmin[ray]) for ray, _, tt, *_ in hits]           # at the small pairs' minimum
     first = np.full(len(t), np.iinfo(np.int64).max)
-    for (ray, pair, _, _), w in zip(hits, best):
+    for (ray, pair, *_), w in zip(hits, best):
         np.minimum.at(first, ray[w], small[pair[w]])                              # its earliest pair
-    for (ray, pair, tt, nl), w in zip(hits, best):
+    for (ray, pair, tt, kind, Ok, Dk), w in zip(hits, best):
         if masks:
             starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
             for s0, s1 in zip(starts, np.r_[starts[1:], len(pair)]):
@@ -346,10 +404,11 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         pid[rw] = pw
         if nrm is None or not len(w):
             continue
+        nl = local_normals(kind, Ok, Dk, tt, w)                                   # (len(w), 3)
         order = np.argsort(pw, kind="stable")
         bounds = np.flatnonzero(np.diff(pw[order])) + 1
         for g in np.split(order, bounds):                                         # one primitive's winners
-            nrm[rw[g]] = _world_normals(nl[w[g]], A[pw[g[0]]])
+            nrm[rw[g]] = _world_normals(nl[g], A[pw[g[0]]])
     return seen
 
 
@@ -439,10 +498,35 @@ class RayBins:
         i1 = min(int(math.floor((a1 - self.lo[0]) / self.cell)), self.ni - 1)
         j0 = max(int(math.floor((b0 - self.lo[1]) / self.cell)), 0)
         j1 = min(int(math.floor((b1 - self.lo[1]) / self.cell)), self.nj - 1)
+        return self.cells(i0, i1, j0, j1)
+
+    def cells(self, i0: int, i1: int, j0: int, j1: int) -> np.ndarray:
+        """Rays in the cells i0..i1 x j0..j1 (inclusive; empty where i1 < i0 or j1 < j0)."""
         if i1 < i0 or j1 < j0:
             return np.zeros(0, np.int64)
-        parts = [self.rays[self.start[i * self.nj + j0]:self.start[i * self.nj + j1 + 1]] for i in range(i0, i1 + 1)]
-        return np.concatenate(parts) if len(parts) > 1 else parts[0]
+        st, nj = self.start, self.nj
+        if i0 == i1:
+            return self.rays[st[i0 * nj + j0]:st[i0 * nj + j1 + 1]]
+        return np.concatenate([self.rays[st[i * nj + j0]:st[i * nj + j1 + 1]] for i in range(i0, i1 + 1)])
+
+    def cell_ranges(self, a0, a1, b0, b1):
+        """``query``'s cell ranges for many rectangles at once (arrays (P,) of key bounds):
+        i0, i1, j0, j1 (P,) int64 (as ``query`` computes them: floor of the same float64
+        quotients) and the number of rays in each range (0 where empty)."""
+        lo0, lo1, cell = float(self.lo[0]), float(self.lo[1]), self.cell
+        i0 = np.maximum(np.floor((np.asarray(a0, np.float64) - lo0) / cell), 0).astype(np.int64)
+        i1 = np.minimum(np.floor((np.asarray(a1, np.float64) - lo0) / cell), self.ni - 1).astype(np.int64)
+        j0 = np.maximum(np.floor((np.asarray(b0, np.float64) - lo1) / cell), 0).astype(np.int64)
+        j1 = np.minimum(np.floor((np.asarray(b1, np.float64) - lo1) / cell), self.nj - 1).astype(np.int64)
+        if not hasattr(self, "_table"):                        # summed-area table of rays per cell
+            per_cell = np.diff(self.start).reshape(self.ni, self.nj)
+            self._table = np.zeros((self.ni + 1, self.nj + 1), np.int64)
+            self._table[1:, 1:] = per_cell.cumsum(axis=0).cumsum(axis=1)
+        ok = (i1 >= i0) & (j1 >= j0)
+        a, b, c, d = (np.where(ok, x, 0) for x in (i0, i1 + 1, j0, j1 + 1))
+        T = self._table
+        count = np.where(ok, T[b, d] - T[a, d] - T[b, c] + T[a, c], 0)
+        return i0, i1, j0, j1, count
 
 
 def _ground_t(oz, dirs, ground_z: float, max_dist: float) -> np.ndarray:
@@ -553,10 +637,12 @@ def occluded_towards(points: np.ndarray, direction, prims, cell: float = 0.5, ig
     C = prims.centre.astype(np.float32)
     Ds = A64 @ s                                                           # (P, 3) local directions
     order = np.argsort(-np.prod(hi - lo, axis=1), kind="stable")           # large occluders first
-    for p in order:
-        cand = bins.query(lo[p, 0], hi[p, 0], lo[p, 1], hi[p, 1])
-        if len(cand) == 0:
-            continue
+    i0, i1, j0, j1, count = bins.cell_ranges(lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1])   # (P,) each
+    order = order[count[order] > 0]                                        # primitives with rays to test
+    kinds = prims.kind.tolist()
+    for p, a0, a1, b0, b1 in zip(order.tolist(), i0[order].tolist(), i1[order].tolist(), j0[order].tolist(),
+                                 j1[order].tolist()):
+        cand = bins.cells(a0, a1, b0, b1)                                  # = bins.query(lo[p, 0], ...)
         keep = (height[cand] < top[p]) & ~out[cand]
         if ignore is not None:
             keep &= ignore[cand] != p
@@ -564,7 +650,7 @@ def occluded_towards(points: np.ndarray, direction, prims, cell: float = 0.5, ig
         if len(cand) == 0:
             continue
         Ol = (pts[cand] - C[p]) @ A[p].T                                    # (k, 3) local origins
-        out[cand[ray_meets(int(prims.kind[p]), Ol, Ds[p])]] = True
+        out[cand[ray_meets(kinds[p], Ol, Ds[p])]] = True
     return out
 
 

@@ -167,9 +167,11 @@ def voxelise(prims, road, dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORI
 
 def points_to_flat_index(points: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORIGIN):
     """Flat (X, Y, Z) C-order voxel index of points (N, 3) inside the grid."""
-    idx = np.floor((np.asarray(points, np.float64) - np.asarray(origin)) / size).astype(np.int64)
-    ok = ((idx >= 0) & (idx < np.asarray(dims))).all(axis=1)
-    idx = idx[ok]
+    f = (np.asarray(points, np.float64) - np.asarray(origin, np.float64)) / size     # (N, 3) voxel units
+    np.floor(f, out=f)
+    x, y, z = f[:, 0], f[:, 1], f[:, 2]                 # the bounds on the floats: no (N, 3) ints, no reduce
+    ok = (x >= 0) & (x < dims[0]) & (y >= 0) & (y < dims[1]) & (z >= 0) & (z < dims[2])
+    idx = f[ok].astype(np.int64)
     return (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
 
 
