@@ -24,11 +24,12 @@ The policy (we chose it from that measurement; the paper has nothing to say here
 
 The native thread pools (``limit_native_pools``, measured in docs/benchmarks.md, "Data off the
 critical path"): torch's count does not reach numpy's OpenBLAS or OpenCV, which start a thread
-per CPU of their own. In the synthetic stream's DataLoader worker they took 17 % more CPU than
-the one core the worker is given (12 lite frames: 9.1 against 7.8 CPU seconds, in the same wall
-time), CPU the training process on the other core was waiting for. ``configure`` limits both to
-the intra-op count, and every DataLoader worker of ``training.batches`` to one (as torch does
-for its own ops there). The numbers do not change: 16 streamed lite frames and 2 full-size
+per CPU of their own. Making 12 lite stream frames (one torch thread) they took 17 % more CPU
+than with one thread each (9.1 against 7.8 CPU seconds, for 7.4 against 7.8 s of wall time):
+CPU that a stream worker takes from the core of the training process beside it (a stage-1 step
+fed by the worker, each scene used twice: 316-322 against 372-390 ms, means of 48 steps, this
+and last round's code). ``configure`` limits both to the intra-op count, and every DataLoader
+worker of ``training.batches`` to one (as torch does for its own ops there). The numbers do not change: 16 streamed lite frames and 2 full-size
 frames came out byte for byte the same with one BLAS thread and with two.
 
 The allocator (``tune_allocator``, measured in docs/benchmarks.md, "Allocator"): glibc hands every
@@ -43,6 +44,7 @@ Standard library only: it must be importable before torch.
 from __future__ import annotations
 
 import ctypes
+import operator
 import os
 
 WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
@@ -114,8 +116,13 @@ def limit_native_pools(n: int) -> dict:
     """Limit numpy's BLAS (every loaded BLAS library, through threadpoolctl) and OpenCV's
     ``parallel_for`` to ``n`` threads; returns {pool: threads now} for logs and JSON (module
     docstring).  torch's own pool is ``torch.set_num_threads``'s."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    try:
+        count = operator.index(n)                           # int or numpy integer, not 1.5 or "2"
+    except TypeError:
+        count = 0
+    if isinstance(n, bool) or count < 1:
         raise ValueError(f"native thread pools: expected a thread count >= 1, got {n!r}")
+    n = count
     import cv2
     import threadpoolctl
 

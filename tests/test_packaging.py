@@ -12,7 +12,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 # import name -> distribution name
 DIST = {"cv2": "opencv-python-headless", "torch": "torch", "numpy": "numpy", "matplotlib": "matplotlib",
-        "tqdm": "tqdm", "pyvista": "pyvista", "ipywidgets": "ipywidgets", "shapely": "shapely"}
+        "tqdm": "tqdm", "pyvista": "pyvista", "ipywidgets": "ipywidgets", "shapely": "shapely",
+        "threadpoolctl": "threadpoolctl"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -43,7 +44,7 @@ def test_every_third_party_import_is_declared():
             if dist is None or dist not in runtime | extras:
                 missing.append(f"{f.relative_to(REPO)} imports {mod} (distribution {dist}) not in pyproject.toml")
     assert not missing, "\n".join(missing)
-    assert {"torch", "numpy", "opencv-python-headless", "matplotlib", "tqdm"} <= runtime
+    assert {"torch", "numpy", "opencv-python-headless", "matplotlib", "tqdm", "threadpoolctl"} <= runtime
 
 
 def test_model_files_depend_on_torch_only():

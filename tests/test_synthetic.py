@@ -538,6 +538,57 @@ def test_intersect_matches_ray_march():
                 assert not np.isfinite(t[k]) or np.isclose(np.abs(O + t[k] * D[k]).max(), 1.0, atol=1e-2)
 
 
+def _intersect_reference(kind, O, D):
+    """intersect as it was before it was split into hit_t and local_normals (every ray's t and
+    normal in one pass), kept verbatim as the reference of the split."""
+    Ox, Oy, Oz = O[..., 0], O[..., 1], O[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if kind == 0:
+            inv = 1.0 / D
+            t1 = (-1.0 - O) * inv
+            t2 = (1.0 - O) * inv
+            tmin = np.minimum(t1, t2)
+            tmax = np.maximum(t1, t2)
+            t0, t1_, t2_ = tmin[:, 0], tmin[:, 1], tmin[:, 2]
+            tn = np.maximum(np.maximum(t0, t1_), t2_)
+            tf = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])
+            hit = (tn <= tf) & (tn > 0)
+            t = np.where(hit, tn, np.inf)
+            axis = np.where((t0 >= t1_) & (t0 >= t2_), 0, np.where(t1_ >= t2_, 1, 2))
+            nrm = np.zeros_like(D)
+            rows = np.arange(len(D))
+            nrm[rows, axis] = -np.sign(D[rows, axis])
+            return t, nrm
+        if kind == 1:
+            a = D[:, 0] ** 2 + D[:, 1] ** 2
+            b = Ox * D[:, 0] + Oy * D[:, 1]
+            c = Ox ** 2 + Oy ** 2 - 1.0
+            disc = b * b - a * c
+            ts = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+            zs = Oz + ts * D[:, 2]
+            side = (disc >= 0) & (a > 0) & (ts > 0) & (np.abs(zs) <= 1.0)
+            t = np.where(side, ts, np.inf)
+            nrm = np.stack([Ox + ts * D[:, 0], Oy + ts * D[:, 1], np.zeros_like(ts)], axis=1)
+            outside = np.abs(Oz) > 1.0
+            if np.any(outside):
+                zc = np.where(Oz > 0, 1, -1).astype(O.dtype)
+                tc = (zc - Oz) / D[:, 2]
+                xc = Ox + tc * D[:, 0]
+                yc = Oy + tc * D[:, 1]
+                cap = outside & (tc > 0) & (xc * xc + yc * yc <= 1.0) & (tc < t)
+                t = np.where(cap, tc, t)
+                nrm[cap, :2] = 0.0
+                nrm[cap, 2] = np.broadcast_to(zc, t.shape)[cap]
+            return t, nrm
+        b = D @ O if O.ndim == 1 else (D * O).sum(axis=1)
+        c = float(O @ O) - 1.0 if O.ndim == 1 else (O * O).sum(axis=1) - 1.0
+        a = (D * D).sum(axis=1)
+        disc = b * b - a * c
+        t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+        t = np.where((disc >= 0) & (t > 0), t, np.inf)
+        return t, O + t[:, None] * D
+
+
 def test_hit_t_and_local_normals_are_intersect_split_in_two():
     """The casts ask hit_t for t and local_normals for the winners' normals only: bit for bit
     intersect's t and its rows, for one origin and per-ray origins, float32 and float64, with
@@ -551,8 +602,11 @@ def test_hit_t_and_local_normals_are_intersect_split_in_two():
                 D = (rng.uniform(-1.3, 1.3, (400, 3)) - O).astype(dtype)     # most rays aimed at the shape
                 D[:40, 0] = 0.0                                              # parallel to a face
                 D[40:60, 2] = 0.0
-                t, nl = R.intersect(kind, O, D)
-                assert np.array_equal(R.hit_t(kind, O, D), t)
+                t, nl = _intersect_reference(kind, O, D)
+                assert R.hit_t(kind, O, D).dtype == t.dtype and np.array_equal(R.hit_t(kind, O, D), t)
+                t2, nl2 = R.intersect(kind, O, D)
+                assert np.array_equal(t2, t) and np.array_equal(nl2, nl, equal_nan=True)
+                assert R.intersect(kind, O, D, normals=False)[1] is None
                 assert np.isfinite(t).sum() > 20
                 for sel in (np.isfinite(t), np.flatnonzero(rng.random(400) < 0.3)):
                     got = R.local_normals(kind, O, D, t, sel)
@@ -582,6 +636,8 @@ def test_ray_bins_cell_ranges_match_query():
         inside = ((keys[:, 0] >= a0[p]) & (keys[:, 0] <= a1[p]) & (keys[:, 1] >= b0[p]) & (keys[:, 1] <= b1[p])
                   & (keys[:, 0] >= -2.0) & (keys[:, 1] >= -1.0) & (keys[:, 0] <= 8.0) & (keys[:, 1] <= 7.5))   # binned
         assert set(np.flatnonzero(inside)) <= set(ref.tolist())               # a superset of the rays inside
+    with pytest.raises(ValueError, match="rectangle bound a1 must be finite"):
+        bins.cell_ranges(a0, np.where(np.arange(300) == 7, np.nan, a1), b0, b1)
 
 
 def test_points_to_flat_index_matches_a_per_point_loop():

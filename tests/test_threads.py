@@ -116,9 +116,12 @@ class Probe(torch.utils.data.Dataset):
     def __getitem__(self, i):
         return pools()
 
+threadpoolctl.threadpool_limits(limits=3, user_api="blas")          # not the default count of any pool here
+cv2.setNumThreads(3)
 before = pools()
 chosen = threads.configure(2)
 after = pools()
+threads.limit_native_pools(np.int64(2))                               # a numpy integer is a count too
 _, item = next(batches(Probe(), 1, seed=0, stage=1, start_step=0, collate=lambda items: items[0], num_workers=1))
 print(json.dumps({"before": before, "chosen": chosen["native_pools"], "after": after, "worker": item}))
 """
@@ -134,6 +137,7 @@ def test_native_pools_follow_the_policy_and_workers_get_one():
                        timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["before"]["blas"] == [3] and got["before"]["opencv"] == 3
     assert got["chosen"] == {"blas": 2, "opencv": 2}
     assert got["after"]["blas"] == [2] and got["after"]["opencv"] == 2 and got["after"]["torch"] == 2
     assert got["worker"] == {"blas": [1], "opencv": 1, "torch": 1}

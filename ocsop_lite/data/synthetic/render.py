@@ -514,6 +514,9 @@ class RayBins:
         i0, i1, j0, j1 (P,) int64 (as ``query`` computes them: floor of the same float64
         quotients) and the number of rays in each range (0 where empty)."""
         lo0, lo1, cell = float(self.lo[0]), float(self.lo[1]), self.cell
+        for name, x in (("a0", a0), ("a1", a1), ("b0", b0), ("b1", b1)):
+            if not np.isfinite(np.asarray(x, np.float64)).all():
+                raise ValueError(f"RayBins.cell_ranges: rectangle bound {name} must be finite")
         i0 = np.maximum(np.floor((np.asarray(a0, np.float64) - lo0) / cell), 0).astype(np.int64)
         i1 = np.minimum(np.floor((np.asarray(a1, np.float64) - lo0) / cell), self.ni - 1).astype(np.int64)
         j0 = np.maximum(np.floor((np.asarray(b0, np.float64) - lo1) / cell), 0).astype(np.int64)
