@@ -28,8 +28,9 @@ per CPU of their own. Making 12 lite stream frames (one torch thread) they took 
 than with one thread each (9.1 against 7.8 CPU seconds, for 7.4 against 7.8 s of wall time):
 CPU that a stream worker takes from the core of the training process beside it (a stage-1 step
 fed by the worker, each scene used twice: 316-322 against 372-390 ms, means of 48 steps, this
-and last round's code). ``configure`` limits both to the intra-op count, and every DataLoader
-worker of ``training.batches`` to one (as torch does for its own ops there). The numbers do not change: 16 streamed lite frames and 2 full-size
+and last round's code). ``configure`` limits both to the intra-op count; every DataLoader
+worker of ``training.batches`` runs BLAS on one (as torch does for its own ops there) and keeps
+the training process's OpenCV count (``worker_init`` says why). The numbers do not change: 16 streamed lite frames and 2 full-size
 frames came out byte for byte the same with one BLAS thread and with two.
 
 The allocator (``tune_allocator``, measured in docs/benchmarks.md, "Allocator"): glibc hands every
@@ -133,9 +134,14 @@ def limit_native_pools(n: int) -> dict:
 
 
 def worker_init(worker_id: int) -> None:
-    """``DataLoader(worker_init_fn=...)``: one thread for the native pools of a worker process
-    (torch already runs its own ops there on one)."""
-    limit_native_pools(1)
+    """``DataLoader(worker_init_fn=...)``: numpy's BLAS on one thread in a worker process (torch
+    already runs its own ops there on one).  OpenCV keeps the count the worker inherited from the
+    training process (``configure``'s: 1 for the lite preset): a forked child must not resize
+    OpenCV's pool once the parent has used it, ``cv2.setNumThreads`` then waits forever for the
+    parent's pool threads, which the child does not have (tested)."""
+    import threadpoolctl
+
+    threadpoolctl.threadpool_limits(limits=1, user_api="blas")
 
 
 MALLOC_ENV = "OCSOP_MALLOC"

@@ -114,6 +114,7 @@ class Probe(torch.utils.data.Dataset):
     def __len__(self):
         return 4
     def __getitem__(self, i):
+        cv2.resize(img, (500, 500), interpolation=cv2.INTER_AREA)     # as the stream's frames do
         return pools()
 
 threadpoolctl.threadpool_limits(limits=3, user_api="blas")          # not the default count of any pool here
@@ -122,25 +123,31 @@ before = pools()
 chosen = threads.configure(2)
 after = pools()
 threads.limit_native_pools(np.int64(2))                               # a numpy integer is a count too
-_, item = next(batches(Probe(), 1, seed=0, stage=1, start_step=0, collate=lambda items: items[0], num_workers=1))
+img = np.random.default_rng(0).random((2000, 2000, 3), dtype=np.float32)
+for _ in range(3):
+    cv2.resize(img, (500, 500), interpolation=cv2.INTER_AREA)         # OpenCV's pool now has threads
+np.ones((400, 400)) @ np.ones((400, 400))                               # and OpenBLAS's
+_, item = next(batches(Probe(), 1, seed=0, stage=1, start_step=0, collate=lambda items: items[0], num_workers=2))
 print(json.dumps({"before": before, "chosen": chosen["native_pools"], "after": after, "worker": item}))
 """
 
 
 def test_native_pools_follow_the_policy_and_workers_get_one():
     """configure(n) limits numpy's BLAS and OpenCV to n threads (they start one per CPU of their
-    own), and a DataLoader worker of training.batches runs them on one, as torch's own ops."""
+    own); a DataLoader worker of training.batches runs BLAS on one, as torch's own ops, and keeps
+    OpenCV's count: forked after the parent used OpenCV's pool, a worker that resized it would
+    wait forever (the probe then times out)."""
     import json
 
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     r = subprocess.run([sys.executable, "-c", _POOLS_PROBE], capture_output=True, text=True, cwd=REPO, env=env,
-                       timeout=120)
+                       timeout=90)                            # a worker stuck on OpenCV's pool fails here
     assert r.returncode == 0, r.stderr[-2000:]
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["before"]["blas"] == [3] and got["before"]["opencv"] == 3
     assert got["chosen"] == {"blas": 2, "opencv": 2}
     assert got["after"]["blas"] == [2] and got["after"]["opencv"] == 2 and got["after"]["torch"] == 2
-    assert got["worker"] == {"blas": [1], "opencv": 1, "torch": 1}
+    assert got["worker"] == {"blas": [1], "opencv": 2, "torch": 1}
 
 
 def test_native_pools_refuse_a_bad_count():

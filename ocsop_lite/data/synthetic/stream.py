@@ -62,9 +62,9 @@ per lite item, 128 x 128 x 16 grid, quiet 2-core machine, one thread, medians of
 (its edge supersampling alone about 0.2) and the drive's visibility 0.23 (0.31 before ``cast``
 batched its small pairs); a lite stage-3 step takes 0.45-0.51 on the same machine, so a frame
 costs 1.6-1.9 steps.  So ``training.batches`` generates in DataLoader workers
-(cfg.train.num_workers), each on one thread, numpy's BLAS and OpenCV included
-(``threads.worker_init``: left at one thread per CPU they reached into the training process's
-core), and ``reuse`` trades fresh scenes for speed where a frame costs more than a step.
+(cfg.train.num_workers), each on one thread, numpy's BLAS included (``threads.worker_init``:
+left at one thread per CPU it reached into the training process's core; OpenCV keeps the
+training process's count, 1 for lite), and ``reuse`` trades fresh scenes for speed where a frame costs more than a step.
 """
 from __future__ import annotations
 
