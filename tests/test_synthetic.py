@@ -613,9 +613,13 @@ def test_hit_t_and_local_normals_are_intersect_split_in_two():
                     assert got.dtype == nl.dtype and np.array_equal(got, nl[sel], equal_nan=True), (kind, dtype, O.ndim)
                 if kind == SH.BOX:                                           # the column-wise slabs
                     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                        tn, tf = R._slabs(O, D)[:2]
-                        tn2, tf2 = R._slab_interval(O, D)
+                        t1, t2 = (-1.0 - O) * (1.0 / D), (1.0 - O) * (1.0 / D)    # on the (n, 3) array
+                        tmin, tmax = np.minimum(t1, t2), np.maximum(t1, t2)
+                        tn = np.maximum(np.maximum(tmin[:, 0], tmin[:, 1]), tmin[:, 2])
+                        tf = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])
+                        tn2, tf2, lo = R._slabs(O, D)
                     assert np.array_equal(tn, tn2, equal_nan=True) and np.array_equal(tf, tf2, equal_nan=True)
+                    assert all(np.array_equal(tmin[:, k], lo[k], equal_nan=True) for k in range(3))
 
 
 def test_ray_bins_cell_ranges_match_query():

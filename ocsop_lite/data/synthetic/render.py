@@ -210,13 +210,12 @@ def intersect(kind: int, O: np.ndarray, D: np.ndarray, *, normals: bool = True):
 
 def hit_t(kind: int, O: np.ndarray, D: np.ndarray) -> np.ndarray:
     """The t (n,) of ``intersect`` (inf where missed or behind)."""
-    Ox, Oy, Oz = O[..., 0], O[..., 1], O[..., 2]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         if kind == 0:                                                    # box: slabs
-            tn, tf = _slab_interval(O, D)
+            tn, tf, _ = _slabs(O, D)
             return np.where((tn <= tf) & (tn > 0), tn, np.inf)
         if kind == 1:                                                    # cylinder, axis = local z
-            return _cylinder(O, D, Ox, Oy, Oz)[0]
+            return _cylinder(O, D)[0]
         if O.ndim == 1:                                                  # ellipsoid: unit sphere
             return _sphere(O, D, D @ O, float(O @ O) - 1.0)[0]
         return _sphere(O, D, (D * O).sum(axis=1), (O * O).sum(axis=1) - 1.0)[0]
@@ -230,53 +229,40 @@ def local_normals(kind: int, O: np.ndarray, D: np.ndarray, t: np.ndarray, sel=No
         D, t = D[sel], t[sel]
         if O.ndim == 2:
             O = O[sel]
-    Ox, Oy, Oz = O[..., 0], O[..., 1], O[..., 2]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         if kind == 0:
-            _, _, t0, t1_, t2_ = _slabs(O, D)
+            _, _, (t0, t1_, t2_) = _slabs(O, D)
             axis = np.where((t0 >= t1_) & (t0 >= t2_), 0, np.where(t1_ >= t2_, 1, 2))   # first argmax
             nrm = np.zeros_like(D)
             rows = np.arange(len(D))
             nrm[rows, axis] = -np.sign(D[rows, axis])
             return nrm
         if kind == 1:
-            return _cylinder(O, D, Ox, Oy, Oz, normals=True)[1]
+            return _cylinder(O, D, normals=True)[1]
         return O + t[:, None] * D                                        # sphere: t is the final t
 
 
 def _slabs(O, D):
-    """Box slab entry / exit (tn, tf) and the per-axis entries (t0, t1, t2) of rays O + t D."""
-    inv = 1.0 / D
-    t1 = (-1.0 - O) * inv
-    t2 = (1.0 - O) * inv
-    tmin = np.minimum(t1, t2)                                            # (n, 3)
-    tmax = np.maximum(t1, t2)
-    t0, t1_, t2_ = tmin[:, 0], tmin[:, 1], tmin[:, 2]                    # axis reductions spelt out:
-    tn = np.maximum(np.maximum(t0, t1_), t2_)                            # numpy's reduce over a length-3
-    tf = np.minimum(np.minimum(tmax[:, 0], tmax[:, 1]), tmax[:, 2])      # axis is slow
-    return tn, tf, t0, t1_, t2_
-
-
-def _slab_interval(O, D):
-    """(tn, tf) of ``_slabs``, one axis at a time on contiguous (n,) columns (the same
-    operations on the same values in the same order: bit for bit ``_slabs``; 2-4x faster)."""
-    tn = tf = None
+    """Box slabs of rays O + t D: entry tn (n,), exit tf (n,) and the per-axis entries [t0, t1, t2]
+    (each (n,)).  One axis at a time on contiguous columns (2-4x faster than on the (n, 3) array,
+    the same operations on the same values); the length-3 reductions spelt out, as numpy's
+    reduce over a length-3 axis is slow."""
+    lo, hi = [], []
     for ax in range(3):
         inv = 1.0 / D[:, ax]
         o = O[..., ax]
         a = (-1.0 - o) * inv
         b = (1.0 - o) * inv
-        lo, hi = np.minimum(a, b), np.maximum(a, b)
-        if tn is None:
-            tn, tf = lo, hi
-        else:
-            np.maximum(tn, lo, out=tn)                                   # max(max(t0, t1), t2), as _slabs
-            np.minimum(tf, hi, out=tf)
-    return tn, tf
+        lo.append(np.minimum(a, b))
+        hi.append(np.maximum(a, b))
+    tn = np.maximum(np.maximum(lo[0], lo[1]), lo[2])
+    tf = np.minimum(np.minimum(hi[0], hi[1]), hi[2])
+    return tn, tf, lo
 
 
-def _cylinder(O, D, Ox, Oy, Oz, normals: bool = False):
+def _cylinder(O, D, normals: bool = False):
     """Unit cylinder (axis = local z): t (n,) and, with ``normals``, the local normals (n, 3)."""
+    Ox, Oy, Oz = O[..., 0], O[..., 1], O[..., 2]
     a = D[:, 0] ** 2 + D[:, 1] ** 2
     b = Ox * D[:, 0] + Oy * D[:, 1]
     c = Ox ** 2 + Oy ** 2 - 1.0
@@ -491,6 +477,8 @@ class RayBins:
         self.rays = idx[order]                                                   # ray ids sorted by cell
         self.start = np.zeros(self.ni * self.nj + 1, np.int64)
         np.cumsum(np.bincount(cid, minlength=self.ni * self.nj), out=self.start[1:])
+        self.table = np.zeros((self.ni + 1, self.nj + 1), np.int64)               # summed-area count of rays
+        self.table[1:, 1:] = np.diff(self.start).reshape(self.ni, self.nj).cumsum(axis=0).cumsum(axis=1)
 
     def query(self, a0, a1, b0, b1) -> np.ndarray:
         """Rays in the cells overlapping [a0, a1] x [b0, b1] (key units)."""
@@ -521,13 +509,9 @@ class RayBins:
         i1 = np.minimum(np.floor((np.asarray(a1, np.float64) - lo0) / cell), self.ni - 1).astype(np.int64)
         j0 = np.maximum(np.floor((np.asarray(b0, np.float64) - lo1) / cell), 0).astype(np.int64)
         j1 = np.minimum(np.floor((np.asarray(b1, np.float64) - lo1) / cell), self.nj - 1).astype(np.int64)
-        if not hasattr(self, "_table"):                        # summed-area table of rays per cell
-            per_cell = np.diff(self.start).reshape(self.ni, self.nj)
-            self._table = np.zeros((self.ni + 1, self.nj + 1), np.int64)
-            self._table[1:, 1:] = per_cell.cumsum(axis=0).cumsum(axis=1)
         ok = (i1 >= i0) & (j1 >= j0)
         a, b, c, d = (np.where(ok, x, 0) for x in (i0, i1 + 1, j0, j1 + 1))
-        T = self._table
+        T = self.table
         count = np.where(ok, T[b, d] - T[a, d] - T[b, c] + T[a, c], 0)
         return i0, i1, j0, j1, count
 

@@ -64,7 +64,8 @@ batched its small pairs); a lite stage-3 step takes 0.45-0.51 on the same machin
 costs 1.6-1.9 steps.  So ``training.batches`` generates in DataLoader workers
 (cfg.train.num_workers), each on one thread, numpy's BLAS included (``threads.worker_init``:
 left at one thread per CPU it reached into the training process's core; OpenCV keeps the
-training process's count, 1 for lite), and ``reuse`` trades fresh scenes for speed where a frame costs more than a step.
+training process's count, 1 for lite), and ``reuse`` trades fresh scenes for speed where a
+frame costs more than a step.
 """
 from __future__ import annotations
 
