@@ -13,7 +13,8 @@ import torch.nn.functional as F
 
 from ocsop_lite.config import get_config
 from ocsop_lite.model.ocsop import build_model
-from ocsop_lite.model.unet3d import (Bottleneck3D, SegmentationHead, UNet3D, avg_pool, axis_conv, pixel_shuffle_3d,
+from ocsop_lite.model.unet3d import (Bottleneck3D, SegmentationHead, UNet3D, _shuffle_by_permute, _unshuffle_by_permute,
+                                     avg_pool, axis_conv, pixel_shuffle_3d,
                                      pointwise_conv, receptive_field, subvoxel_logits)
 from ocsop_lite.testing import fake_batch
 
@@ -158,6 +159,31 @@ def test_pixel_shuffle_and_subvoxel_logits_equal_a_per_voxel_loop():
     assert torch.allclose(subvoxel_logits(h, W, None, r), pixel_shuffle_3d(F.conv3d(h, W), r), atol=1e-12)
     with pytest.raises(ValueError, match="multiple"):
         pixel_shuffle_3d(torch.zeros(1, 12, 2, 2, 2), 2)
+
+
+def test_blocked_pixel_shuffle_equals_the_permuted_one_bit_for_bit_with_its_gradient():
+    """The blocked copy (pixel_shuffle_3d) against its definition (one reshape -> permute ->
+    reshape): same bytes forward, same gradient as autograd of the permuted version, for
+    batches above 1, r = 2 and 3, float32 and float64, and a non-contiguous input."""
+    g = torch.Generator().manual_seed(3)
+    cases = [((2, 3 * 8, 3, 4, 5), 2, torch.float32), ((1, 2 * 27, 2, 3, 2), 3, torch.float64),
+             ((1, 20 * 8, 6, 5, 4), 2, torch.float32)]
+    for shape, r, dtype in cases:
+        x = torch.randn(*shape, generator=g, dtype=dtype, requires_grad=True)
+        y_fast, y_ref = pixel_shuffle_3d(x, r), _shuffle_by_permute(x, r)
+        assert y_fast.is_contiguous() and y_fast.shape == y_ref.shape
+        assert torch.equal(y_fast, y_ref)
+        go = torch.randn(y_ref.shape, generator=g, dtype=dtype)
+        g_fast, = torch.autograd.grad(y_fast, x, go)
+        g_ref, = torch.autograd.grad(y_ref, x, go)
+        assert torch.equal(g_fast, g_ref)
+        assert torch.equal(_unshuffle_by_permute(y_fast, r), x)            # the inverse undoes it
+    x = torch.randn(1, 8, 4, 3, 6, generator=g).permute(0, 1, 4, 3, 2)      # (1, 8, 6, 3, 4), strided
+    assert not x.is_contiguous()
+    assert torch.equal(pixel_shuffle_3d(x, 2), _shuffle_by_permute(x, 2))
+    h = torch.randn(1, 3, 2, 2, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    W = torch.randn(2 * 8, 3, 1, 1, 1, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, w: subvoxel_logits(a, w, None, 2), (h, W))
 
 
 def test_subvoxel_head_starts_as_nearest_upsampling_of_an_ordinary_head():

@@ -72,14 +72,60 @@ LEVELS = (1, 2, 3)      # lifting grid, 1/2, 1/4 (latent)
 def pixel_shuffle_3d(x: torch.Tensor, r: int) -> torch.Tensor:
     """(B, K r^3, X, Y, Z) -> (B, K, r X, r Y, r Z): channel k r^3 + (i r + j) r + l of voxel
     (x, y, z) becomes class k of the output voxel (r x + i, r y + j, r z + l) (the 3D form
-    of ``torch.nn.functional.pixel_shuffle``'s order)."""
+    of ``torch.nn.functional.pixel_shuffle``'s order). Returns a new contiguous tensor.
+
+    The values are those of one reshape -> permute -> reshape (``_shuffle_by_permute``); only
+    the copy is done differently: as B K r^3 copies of one (X, Y, Z) block each into its
+    strided place. A single 8-axis permuted copy, whose innermost output axis has r elements,
+    ran at about a seventh of the machine's copy bandwidth; the blocked copy is twice as fast
+    on the lite head's (1, 160, 64, 64, 8) (docs/benchmarks.md). The gradient is the inverse
+    permutation (the same bytes as autograd of the permuted version; tested)."""
     B, C, X, Y, Z = x.shape
     if C % r ** 3:
         raise ValueError(f"pixel_shuffle_3d: {C} channels are not a multiple of r^3 = {r ** 3}")
+    return _PixelShuffle3d.apply(x, int(r))
+
+
+def _shuffle_by_permute(x: torch.Tensor, r: int) -> torch.Tensor:
+    """pixel_shuffle_3d as one reshape -> permute -> reshape (its definition; the reference)."""
+    B, C, X, Y, Z = x.shape
     K = C // r ** 3
     x = x.reshape(B, K, r, r, r, X, Y, Z)                      # (B, K, i, j, l, X, Y, Z)
     x = x.permute(0, 1, 5, 2, 6, 3, 7, 4)                      # (B, K, X, i, Y, j, Z, l)
     return x.reshape(B, K, X * r, Y * r, Z * r)                # (B, K, rX, rY, rZ)
+
+
+def _unshuffle_by_permute(g: torch.Tensor, r: int) -> torch.Tensor:
+    """The inverse of ``_shuffle_by_permute``: (B, K, rX, rY, rZ) -> (B, K r^3, X, Y, Z)."""
+    B, K, Xr, Yr, Zr = g.shape
+    X, Y, Z = Xr // r, Yr // r, Zr // r
+    g = g.reshape(B, K, X, r, Y, r, Z, r)                      # (B, K, X, i, Y, j, Z, l)
+    g = g.permute(0, 1, 3, 5, 7, 2, 4, 6)                      # (B, K, i, j, l, X, Y, Z)
+    return g.reshape(B, K * r ** 3, X, Y, Z)                   # (B, K r^3, X, Y, Z)
+
+
+class _PixelShuffle3d(torch.autograd.Function):
+    """``_shuffle_by_permute`` with a blocked forward copy; backward = the inverse permutation."""
+
+    @staticmethod
+    def forward(ctx, x, r):
+        ctx.r = r
+        B, C, X, Y, Z = x.shape
+        K = C // r ** 3
+        out = x.new_empty(B, K, X * r, Y * r, Z * r)
+        dst = out.view(B, K, X, r, Y, r, Z, r)                 # (B, K, X, i, Y, j, Z, l)
+        src = x.reshape(B, K, r, r, r, X, Y, Z)                # (B, K, i, j, l, X, Y, Z)
+        for b in range(B):
+            for k in range(K):
+                for i in range(r):
+                    for j in range(r):
+                        for l in range(r):
+                            dst[b, k, :, i, :, j, :, l] = src[b, k, i, j, l]     # (X, Y, Z) block
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        return _unshuffle_by_permute(g, ctx.r), None
 
 
 def axis_conv(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
