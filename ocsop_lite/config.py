@@ -66,6 +66,9 @@ def setting(name: str) -> Setting:
     return SETTING_TABLE[name]
 
 
+LIFT_DEPTHS = ("edd", "estimate")   # EDDConfig.lift_depth
+
+
 @dataclass(frozen=True)
 class GridConfig:
     scale: int = 4                   # output-grid divisor of the 256x256x32 grid: 1, 2 or 4
@@ -140,6 +143,12 @@ class EDDConfig:
     depth_min: float = 2.0           # metres (camera z); the volume starts ~2-3 m ahead of cam-2
     depth_max: float = 60.0          # metres; the farthest in-view voxel is ~50.5 m ahead, so the last bins stay unread
     depth_spacing: str = "lid"       # "uniform" | "lid" (CaDDN) | "sid" (spacing-increasing)
+    # which depth distribution the soft lifting reads (settings I-III): "edd" = the EDD's own
+    # (the paper); "estimate" = a diagnostic of ours: the share of each feature cell's pixels
+    # whose external depth estimate (batch["ext_depth"], else setting IV's error model on the
+    # rendered depth, unet.pl_*) falls in each bin. The EDD still gives the content features
+    # and still learns its depth head; only what the lifting reads changes (docs/chain.md)
+    lift_depth: str = "edd"
 
 
 @dataclass(frozen=True)
@@ -347,6 +356,8 @@ def validate(cfg: Config) -> None:
             raise ValueError(f"lifting grid {g.lift_dims} must be divisible by 4 (two U-Net downsamplings)")
     if g.dims[0] // g.lift_dims[0] not in (1, 2):
         raise ValueError(f"grid.lift_divisor={g.lift_divisor}: the U-Net head reaches 1x or 2x its lifting grid")
+    if cfg.edd.lift_depth not in LIFT_DEPTHS:
+        raise ValueError(f"edd.lift_depth={cfg.edd.lift_depth!r}: expected one of {LIFT_DEPTHS}")
     u = cfg.unet
     if u.head_upsample not in ("shuffle", "transpose") or u.head_branch_convs not in (1, 2) or u.reduction < 1 \
             or u.inner_min < 1:

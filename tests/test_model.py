@@ -375,3 +375,84 @@ def test_iv_depth_absrel_about_0_1_on_the_sample_frames(lite):
             rel.append(((_noisy(d, [seed], lite) - d).abs() / d)[ok].mean().item())
     absrel = sum(rel) / len(rel)
     assert 0.08 < absrel < 0.12, absrel
+
+
+def _pooled_histogram_by_loops(depth, model, num_bins, h, w):
+    """Reference of ``estimate_depth_probs``: per cell of an (h, w) grid over the image (adaptive
+    pooling's cells: rows floor(i H / h) .. ceil((i + 1) H / h)), the share of its pixels whose
+    depth lies in each bin, the bin found by scanning the bin edges."""
+    import math
+
+    from ocsop_lite.model.lifting import depth_bin_edges
+
+    edges = depth_bin_edges(d_min=model.d_min, d_max=model.d_max, num_bins=num_bins,
+                            spacing=model.depth_spacing).tolist()
+    B, H, W = depth.shape
+    out = torch.zeros(B, num_bins, h, w, dtype=torch.float64)
+    for b in range(B):
+        for i in range(h):
+            r0, r1 = (i * H) // h, math.ceil((i + 1) * H / h)
+            for j in range(w):
+                c0, c1 = (j * W) // w, math.ceil((j + 1) * W / w)
+                n = (r1 - r0) * (c1 - c0)
+                for r in range(r0, r1):
+                    for c in range(c0, c1):
+                        d = float(depth[b, r, c])
+                        for k in range(num_bins):
+                            if edges[k] <= d < edges[k + 1]:
+                                out[b, k, i, j] += 1.0 / n
+    return out
+
+
+def test_estimate_lifting_reads_the_estimate_histogram_and_not_the_edd_depth(lite):
+    """edd.lift_depth="estimate": the lifting reads the per-cell histogram of the external depth
+    (checked against a loop over cells, pixels and bin edges), so F3D is lift_features along
+    it, changes with the estimate and not with the EDD's depth head; "edd" reads the EDD."""
+    from ocsop_lite.config import override
+    from ocsop_lite.model.lifting import lift_features
+
+    cfg = override(lite, "edd.lift_depth", "estimate")
+    model = build_model(cfg, "I").eval()
+    assert model.lift_depth == "estimate" and build_model(lite, "I").lift_depth == "edd"
+    batch = fake_batch(cfg, batch_size=2, seed=4)
+    g = torch.Generator().manual_seed(5)
+    H, W = cfg.image.input_hw
+    ext = torch.rand(2, H, W, generator=g) * 70                       # some beyond d_max, some below d_min
+    ext[:, :10] = 0                                                   # no estimate in the top rows (sky)
+    batch["ext_depth"] = ext
+    D = cfg.edd.depth_bins
+    small = ext[:, :23, :31]                                          # the reference loop on a crop of the map
+    for h, w in ((5, 7), (23, 31), (4, 9)):
+        ref = _pooled_histogram_by_loops(small, model, D, h, w)
+        got = model.estimate_depth_probs(small, [(h, w)], num_bins=D)[0]
+        assert torch.allclose(got.double(), ref, atol=1e-6)
+    with torch.no_grad():
+        depth_logits, content = model.edd(batch["img"])
+        probs = model.estimate_depth_probs(ext, [c.shape[-2:] for c in content], num_bins=D)
+        assert all(float(p[:, :, 0].abs().max()) == 0.0 for p in probs[:1])      # the sky row of the finest scale
+        ref_f3d = lift_features(content, probs, proj_uv=batch["proj_uv"], proj_depth=batch["proj_depth"],
+                                fov_mask=batch["fov_mask"], dims=model.lift_dims, img_w=model.crop_wh[0],
+                                img_h=model.crop_wh[1], d_min=model.d_min, d_max=model.d_max,
+                                spacing=model.depth_spacing)
+        f3d = model(batch, stage=1)["f3d"]
+        assert torch.equal(f3d, ref_f3d)
+        for p in model.edd.depth_decoder.parameters():               # the EDD's depth head is not read
+            p.add_(torch.randn(p.shape, generator=g))
+        assert torch.equal(model(batch, stage=1)["f3d"], f3d)
+        assert not torch.equal(model({**batch, "ext_depth": ext * 0.9}, stage=1)["f3d"], f3d)
+        edd_model = build_model(lite, "I").eval()
+        edd_model.load_state_dict(model.state_dict())
+        assert not torch.equal(edd_model(batch, stage=1)["f3d"], f3d)
+
+
+def test_estimate_lifting_needs_a_depth_and_a_known_name(lite):
+    from ocsop_lite.config import override, validate
+
+    model = build_model(override(lite, "edd.lift_depth", "estimate"), "III").eval()
+    batch = fake_batch(lite)
+    del batch["depth"]
+    with pytest.raises(ValueError, match="depth"):
+        model(batch, stage=1)
+    with pytest.raises(ValueError, match="lift_depth"):
+        validate(override(lite, "edd.lift_depth", "lidar"))
+    assert build_model(override(lite, "edd.lift_depth", "estimate"), "IV").lift_depth == "edd"   # IV has no lifting

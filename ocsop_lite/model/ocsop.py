@@ -37,6 +37,14 @@ mode "pred", each ground-truth box also joins the fused set with probability
 ``gt_mix_prob``, jittered (``gt_jitter``, see ``FusionConfig``; our choice: the fusion
 learns to use boxes before the detector's are good, and to tolerate their errors).
 
+Lifting depth (``lift_depth``, settings I-III; a diagnostic we added, not in the paper): "edd"
+(default, the paper) lifts along the EDD's depth distribution; "estimate" lifts along an
+external depth estimate instead (``batch["ext_depth"]``, else setting IV's error model on the
+rendered depth), as a histogram: at each lifting scale, the share of the cell's pixels whose
+estimate falls in each depth bin (``estimate_depth_probs``). The EDD still supplies the content
+features and its depth head still learns from the depth loss. It measures what better depth
+would give the whole chain (docs/chain.md).
+
 Bad input (wrong image or projection shape, NaN, missing keys) raises ``ValueError``
 naming the tensor and the expected shape, before any computation.
 """
@@ -46,13 +54,14 @@ import zlib
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
-from ..config import Config
+from ..config import LIFT_DEPTHS, Config
 from ..config import setting as setting_spec
 from .detector import BEVDetector
 from .edd import EDD
 from .fusion import BoxFusion, ConcatBoxFusion
-from .lifting import lift_features, noisy_depth, pseudo_lidar_occupancy
+from .lifting import depth_to_bin_index, lift_features, noisy_depth, pseudo_lidar_occupancy
 from .nms import batched_select
 from .unet3d import UNet3D
 
@@ -103,10 +112,14 @@ class OCSOP(nn.Module):
                  crop_wh=(1220, 370), input_hw=(92, 305), d_min: float = 2.0,
                  d_max: float = 60.0, depth_spacing: str = "lid", pl_noise: dict | None = None, setting: str = "III",
                  obj_threshold: float = 0.2, nms_iou: float = 0.7, max_boxes: int = 20, gt_mix_prob: float = 0.0,
-                 gt_jitter=(0.0, 0.0, 0.0, 0.0), num_det_classes: int = 3, fusion_level: int = 3):
+                 gt_jitter=(0.0, 0.0, 0.0, 0.0), num_det_classes: int = 3, fusion_level: int = 3,
+                 lift_depth: str = "edd"):
         super().__init__()
         if (edd is None) == (pl_stem is None):
             raise ValueError("give exactly one of edd (settings I-III) and pl_stem (setting IV)")
+        if lift_depth not in LIFT_DEPTHS:
+            raise ValueError(f"lift_depth must be one of {LIFT_DEPTHS}, got {lift_depth!r}")
+        self.lift_depth = lift_depth
         self.edd, self.pl_stem, self.unet, self.detector, self.fusion = edd, pl_stem, unet, detector, fusion
         self.lift_dims = tuple(lift_dims)
         self.lift_voxel_size, self.origin = lift_voxel_size, tuple(origin)
@@ -139,6 +152,7 @@ class OCSOP(nn.Module):
         expected = {"proj_uv": (B, N, 2), "proj_depth": (B, N), "fov_mask": (B, N)}
         if self.pl_stem is not None:
             expected = {"K": (B, 3, 3), "T_velo_2_cam": (B, 4, 4)}
+        if self.pl_stem is not None or self.lift_depth == "estimate":
             expected["ext_depth" if "ext_depth" in batch else "depth"] = (B, H, W)
         for key, shape in expected.items():
             t = get(key)
@@ -157,21 +171,45 @@ class OCSOP(nn.Module):
     def lift(self, batch: dict) -> tuple[torch.Tensor, list | None]:
         """Image -> F3D (B, c0, X', Y', Z') and the depth logits (None in setting IV)."""
         if self.edd is None:
-            depth = batch.get("ext_depth")
-            if depth is None:
-                seeds = [frame_seed(m, b) for b, m in enumerate(batch.get("meta") or [None] * batch["depth"].shape[0])]
-                depth = noisy_depth(batch["depth"], seeds=seeds, **self.pl_noise)              # (B, H, W)
-            occ = pseudo_lidar_occupancy(depth, K=batch["K"], T_velo_2_cam=batch["T_velo_2_cam"],
+            occ = pseudo_lidar_occupancy(self.external_depth(batch), K=batch["K"], T_velo_2_cam=batch["T_velo_2_cam"],
                                          dims=self.lift_dims, voxel_size=self.lift_voxel_size, origin=self.origin,
                                          img_w=self.crop_wh[0], img_h=self.crop_wh[1])        # (B, 1, X', Y', Z')
             return self.pl_stem(occ.to(batch["img"].dtype)), None
         depth_logits, content = self.edd(batch["img"])                                         # lists over scales
+        if self.lift_depth == "estimate":
+            probs = self.estimate_depth_probs(self.external_depth(batch), [c.shape[-2:] for c in content],
+                                              num_bins=depth_logits[0].shape[1])              # (B, D, h_s, w_s)
+            return self.lift_along(batch, [p.to(c.dtype) for p, c in zip(probs, content)], content), depth_logits
         return self.soft_lift(batch, depth_logits, content), depth_logits
+
+    def external_depth(self, batch: dict) -> torch.Tensor:
+        """(B, H, W) metres: ``batch["ext_depth"]`` if given (a user's depth maps, untouched), else
+        the rendered ``batch["depth"]`` through setting IV's error model (``noisy_depth``, seeded
+        per frame)."""
+        depth = batch.get("ext_depth")
+        if depth is None:
+            seeds = [frame_seed(m, b) for b, m in enumerate(batch.get("meta") or [None] * batch["depth"].shape[0])]
+            depth = noisy_depth(batch["depth"], seeds=seeds, **self.pl_noise)                  # (B, H, W)
+        return depth
+
+    def estimate_depth_probs(self, depth: torch.Tensor, sizes, *, num_bins: int) -> list:
+        """A depth map (B, H, W) -> per size (h, w): (B, D, h, w), the share of the cell's pixels
+        whose depth falls in each bin (adaptive average pooling of the one-hot bins; a pixel
+        without depth or outside [d_min, d_max) counts in no bin, so a cell sums to its share of
+        such pixels, 0 in the sky)."""
+        idx = depth_to_bin_index(depth, d_min=self.d_min, d_max=self.d_max, num_bins=num_bins,
+                                 spacing=self.depth_spacing, invalid=num_bins)               # (B, H, W), D = none
+        onehot = F.one_hot(idx, num_bins + 1)[..., :num_bins].permute(0, 3, 1, 2).float()    # (B, D, H, W)
+        return [F.adaptive_avg_pool2d(onehot, tuple(int(v) for v in hw)) for hw in sizes]    # (B, D, h, w)
 
     def soft_lift(self, batch: dict, depth_logits: list, content: list) -> torch.Tensor:
         """EDD's outputs -> F3D (B, C, X', Y', Z'): depth softmax, then the soft lifting along
         the batch's projection (the second half of ``lift``; the benchmark times it alone)."""
         probs = [lg.softmax(dim=1) for lg in depth_logits]                                     # (B, D, h_s, w_s)
+        return self.lift_along(batch, probs, content)
+
+    def lift_along(self, batch: dict, probs: list, content: list) -> torch.Tensor:
+        """Content features lifted along depth distributions ``probs`` (per scale (B, D, h_s, w_s))."""
         return lift_features(content, probs, proj_uv=batch["proj_uv"], proj_depth=batch["proj_depth"],
                              fov_mask=batch["fov_mask"], dims=self.lift_dims, img_w=self.crop_wh[0],
                              img_h=self.crop_wh[1], d_min=self.d_min, d_max=self.d_max,
@@ -345,4 +383,5 @@ def build_model(cfg: Config, setting: str = "III", seed: int | None = None, *, d
                  d_max=e.depth_max, depth_spacing=e.depth_spacing, pl_noise=pl, setting=setting,
                  obj_threshold=cfg.det.obj_threshold, nms_iou=cfg.det.nms_iou, max_boxes=cfg.det.max_boxes,
                  gt_mix_prob=cfg.fusion.gt_mix_prob, gt_jitter=cfg.fusion.gt_jitter,
-                 num_det_classes=len(cfg.det.classes), fusion_level=cfg.fusion.level)
+                 num_det_classes=len(cfg.det.classes), fusion_level=cfg.fusion.level,
+                 lift_depth=e.lift_depth if spec.dual_decoder else "edd")
