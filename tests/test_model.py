@@ -429,7 +429,7 @@ def test_estimate_lifting_reads_the_estimate_histogram_and_not_the_edd_depth(lit
     with torch.no_grad():
         depth_logits, content = model.edd(batch["img"])
         probs = model.estimate_depth_probs(ext, [c.shape[-2:] for c in content], num_bins=D)
-        assert all(float(p[:, :, 0].abs().max()) == 0.0 for p in probs[:1])      # the sky row of the finest scale
+        assert float(probs[0][:, :, 0].abs().max()) == 0.0                       # the sky row of the finest scale
         ref_f3d = lift_features(content, probs, proj_uv=batch["proj_uv"], proj_depth=batch["proj_depth"],
                                 fov_mask=batch["fov_mask"], dims=model.lift_dims, img_w=model.crop_wh[0],
                                 img_h=model.crop_wh[1], d_min=model.d_min, d_max=model.d_max,

@@ -18,6 +18,7 @@ AdamW at the preset's lr, weight decay and gradient clip, stage 2's warm-up + co
 STEPS (default the preset's stage-2 steps, 500); one stream worker.  Scored as the ablation
 scores I after stage 2 (``inference.evaluate_detection``: candidate recall within 1 m, Car BEV
 AP|R40 at IoU 0.5 after the objectness threshold and NMS) on the validation frames."""
+import dataclasses
 import json
 import sys
 import time
@@ -35,8 +36,7 @@ from ocsop_lite.data.dataset import collate  # noqa: E402
 from ocsop_lite.data.synthetic.stream import SyntheticStream  # noqa: E402
 from ocsop_lite.experiments import datasets, detection_summary  # noqa: E402
 from ocsop_lite.inference import evaluate_detection  # noqa: E402
-from ocsop_lite.model.detector import BEVDetector  # noqa: E402
-from ocsop_lite.model.ocsop import OCSOP, _seeded  # noqa: E402
+from ocsop_lite.model.ocsop import OCSOP, _seeded, build_detector  # noqa: E402
 from ocsop_lite.training import batches, lr_at, stage_loss  # noqa: E402
 
 
@@ -83,11 +83,10 @@ def main(data, seed, steps=None, inp="classes"):
     make_input, channels = INPUTS[inp]
     cfg = get_config("lite")
     steps = cfg.train.steps[1] if steps is None else steps
-    g, d = cfg.grid, cfg.det
-    det = _seeded(seed, "detector", lambda: BEVDetector(
-        in_channels=channels, num_classes=len(d.classes), bev_channels=d.bev_channels, bev_layers=d.bev_layers,
-        mlp_hidden=d.mlp_hidden, top_k=d.top_k, grid_origin=g.origin, cell_size=g.lift_voxel_size,
-        z_range=(g.origin[2], g.origin[2] + g.lift_dims[2] * g.lift_voxel_size)))
+    # setting I's head from the one place it is wired; build_detector reads its input width from
+    # edd.feat_channels (F3D's width), here the oracle input's
+    wide = dataclasses.replace(cfg, edd=dataclasses.replace(cfg.edd, feat_channels=channels))
+    det = _seeded(seed, "detector", lambda: build_detector(wide, "I"))
     model = OracleDetector(det, cfg, make_input)
     _, _, val = datasets(cfg, data, train=False)
     stream = SyntheticStream(cfg, seed, reuse=cfg.train.det_stream_reuse)   # the det stream's scenes, targets made
