@@ -184,20 +184,37 @@ def config_mismatch(a: dict, b: dict, prefix: str = "") -> list[str]:
 # Fields that change the network's structure; the others (training budget, loss weights,
 # thresholds) may differ between a checkpoint and the model it is loaded into.
 STRUCTURAL = ("grid", "image", "edd", "unet", "det.classes", "det.bev_channels", "det.bev_layers",
-              "det.mlp_hidden", "fusion.dim", "fusion.heads", "fusion.points")
+              "det.mlp_hidden", "det.bev_pool", "fusion.dim", "fusion.heads", "fusion.points")
+# ... and the modules they shape: a checkpoint without those modules (stage 1 of setting III,
+# which the ablation's arms branch from) fits a model that differs in them. det.classes also
+# sets the fusion's box width, so det.* count where the checkpoint has a detector or a fusion.
+FIELD_MODULES = {"det.": ("detector", "fusion"), "fusion.": ("fusion",)}
 
 
-def load_into(model: torch.nn.Module, ck: dict, cfg: Config, path="checkpoint") -> None:
-    """Load weights, failing with the list of structural config fields that differ.
-
-    Fields the checkpoint's config does not have (added to the package after it was written)
-    take their defaults, which by this project's rule keep the older behaviour."""
+def structural_mismatch(ck: dict, cfg: Config, path="checkpoint") -> list[str]:
+    """The structural config fields (``STRUCTURAL``) in which checkpoint ``ck`` and ``cfg``
+    differ, leaving out the fields of modules the checkpoint does not hold (``FIELD_MODULES``).
+    Fields the checkpoint's config lacks (added to the package after it was written) take
+    their defaults, which by this project's rule keep the older behaviour."""
     try:
         stored = config_from_dict(ck["config"]).to_dict()
     except (TypeError, KeyError, ValueError) as e:
         raise CheckpointError(f"{path}: config in checkpoint is unreadable ({e})") from None
-    diffs = [d for d in config_mismatch(stored, cfg.to_dict())
-             if any(d.startswith(s) for s in STRUCTURAL)]
+    modules = {k.split(".")[0] for k in ck.get("model", {})}
+    out = []
+    for d in config_mismatch(stored, cfg.to_dict()):
+        if not any(d.startswith(s) for s in STRUCTURAL):
+            continue
+        owners = next((m for prefix, m in FIELD_MODULES.items() if d.startswith(prefix)), None)
+        if owners is None or modules & set(owners):
+            out.append(d)
+    return out
+
+
+def load_into(model: torch.nn.Module, ck: dict, cfg: Config, path="checkpoint") -> None:
+    """Load weights, failing with the list of structural config fields that differ
+    (``structural_mismatch``)."""
+    diffs = structural_mismatch(ck, cfg, path)
     if diffs:
         raise CheckpointError(f"{path}: checkpoint was trained with another config: " + "; ".join(diffs))
     core = unwrap(model)

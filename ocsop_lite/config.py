@@ -67,6 +67,7 @@ def setting(name: str) -> Setting:
 
 
 LIFT_DEPTHS = ("edd", "estimate")   # EDDConfig.lift_depth
+BEV_POOLS = ("mean", "heights")     # DetectorConfig.bev_pool (model.detector.BEV_POOLS)
 
 
 @dataclass(frozen=True)
@@ -191,6 +192,9 @@ class DetectorConfig:
     nms_iou: float = 0.7             # the paper: NMS IoU threshold
     max_boxes: int = 20              # boxes kept after NMS and fed to the fusion
     heatmap_min_sigma: float = 0.8   # CenterPoint Gaussian radius floor, in BEV cells
+    # how the head sees F3D's heights: "mean" (the paper: average pooling over Z') or "heights"
+    # (a diagnostic we added: the Z' layers stacked as channels, docs/chain.md)
+    bev_pool: str = "mean"
 
 
 @dataclass(frozen=True)
@@ -358,6 +362,8 @@ def validate(cfg: Config) -> None:
         raise ValueError(f"grid.lift_divisor={g.lift_divisor}: the U-Net head reaches 1x or 2x its lifting grid")
     if cfg.edd.lift_depth not in LIFT_DEPTHS:
         raise ValueError(f"edd.lift_depth={cfg.edd.lift_depth!r}: expected one of {LIFT_DEPTHS}")
+    if cfg.det.bev_pool not in BEV_POOLS:
+        raise ValueError(f"det.bev_pool={cfg.det.bev_pool!r}: expected one of {BEV_POOLS}")
     u = cfg.unet
     if u.head_upsample not in ("shuffle", "transpose") or u.head_branch_convs not in (1, 2) or u.reduction < 1 \
             or u.inner_min < 1:

@@ -348,9 +348,9 @@ def load_shared(model: torch.nn.Module, ck: dict, cfg: Config, path="checkpoint"
     keep their (seeded) initial weights. Every module of the checkpoint must exist in the
     model with the same tensors; the model's modules the checkpoint lacks may only be the
     object branch's. Returns the names of the modules left as they were."""
-    from .checkpoint import STRUCTURAL, CheckpointError, config_mismatch
+    from .checkpoint import CheckpointError, structural_mismatch
 
-    diffs = [d for d in config_mismatch(ck["config"], cfg.to_dict()) if any(d.startswith(s) for s in STRUCTURAL)]
+    diffs = structural_mismatch(ck, cfg, path)               # det.* / fusion.* only where ck has those modules
     if diffs:
         raise CheckpointError(f"{path}: checkpoint was trained with another config: " + "; ".join(diffs))
     core = unwrap(model)

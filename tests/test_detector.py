@@ -8,7 +8,7 @@ import torch
 
 from ocsop_lite.config import get_config
 from ocsop_lite.detection_eval import DetectionEvaluator
-from ocsop_lite.model.detector import (BEVDetector, assign_targets, cell_centres, decode, decode_boxes,
+from ocsop_lite.model.detector import (BEVDetector, assign_targets, bev_input, cell_centres, decode, decode_boxes,
                                        detection_loss, encode_boxes, extract_peaks, gaussian_radius,
                                        heatmap_targets)
 from ocsop_lite.model.nms import batched_select
@@ -202,3 +202,46 @@ def test_tiny_overfit_finds_its_boxes():
     assert res["candidate_recall"] == 1.0
     assert res["map"]["bev@loose"] > 50.0
     assert res["map"]["3d@loose"] > 30.0
+
+
+def test_bev_input_against_loops():
+    """bev_pool "mean" is the mean over Z' (the paper); "heights" puts layer z of channel c in
+    BEV channel c * Z' + z, checked element by element against a loop."""
+    g = torch.Generator().manual_seed(3)
+    f3d = torch.randn(2, 3, 5, 4, 6, generator=g, dtype=torch.float64)          # (B, C, X', Y', Z')
+    B, C, X, Y, Z = f3d.shape
+    mean = torch.zeros(B, C, X, Y, dtype=torch.float64)
+    stack = torch.zeros(B, C * Z, X, Y, dtype=torch.float64)
+    for b in range(B):
+        for c in range(C):
+            for x in range(X):
+                for y in range(Y):
+                    mean[b, c, x, y] = sum(f3d[b, c, x, y, z] for z in range(Z)) / Z
+                    for z in range(Z):
+                        stack[b, c * Z + z, x, y] = f3d[b, c, x, y, z]
+    assert torch.allclose(bev_input(f3d, "mean"), mean, rtol=0, atol=1e-12)
+    assert torch.equal(bev_input(f3d, "heights"), stack)
+    with pytest.raises(ValueError, match="bev_pool"):
+        bev_input(f3d, "max")
+
+
+def test_heights_detector_reads_each_layer():
+    """With bev_pool="heights" the head's first convolution has C * Z' inputs and tells the
+    layers apart: moving the content of one layer to another changes the heatmap, which the
+    mean over Z' cannot see. A wrong Z' and an unknown pool are refused by name."""
+    cfg, det = _lite_detector(bev_pool="heights", heights=8)
+    _, mean_det = _lite_detector()
+    C = cfg.edd.feat_channels
+    assert det.bev_cnn[0].weight.shape[1] == C * 8 and mean_det.bev_cnn[0].weight.shape[1] == C
+    det.eval(), mean_det.eval()
+    f = torch.zeros(1, C, 64, 64, 8)
+    f[:, :, 30:34, 30:34, 1] = 1.0                                   # something in layer 1 ...
+    g = torch.zeros_like(f)
+    g[:, :, 30:34, 30:34, 6] = 1.0                                   # ... the same in layer 6
+    with torch.no_grad():
+        assert torch.equal(mean_det(f)["heatmap"], mean_det(g)["heatmap"])
+        assert not torch.allclose(det(f)["heatmap"], det(g)["heatmap"])
+    with pytest.raises(ValueError, match="8 Z' layers"):
+        det(torch.zeros(1, C, 64, 64, 4))
+    with pytest.raises(ValueError, match="bev_pool"):
+        _lite_detector(bev_pool="max")

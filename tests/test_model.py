@@ -456,3 +456,19 @@ def test_estimate_lifting_needs_a_depth_and_a_known_name(lite):
     with pytest.raises(ValueError, match="lift_depth"):
         validate(override(lite, "edd.lift_depth", "lidar"))
     assert build_model(override(lite, "edd.lift_depth", "estimate"), "IV").lift_depth == "edd"   # IV has no lifting
+
+
+def test_bev_pool_reaches_the_head_and_is_validated(lite):
+    """det.bev_pool goes from the config to setting I's and II's head; III has none; an unknown
+    name is refused by validate, naming the field."""
+    from ocsop_lite.config import override, validate
+
+    heights = override(lite, "det.bev_pool", "heights")
+    Z = lite.grid.lift_dims[2]
+    for setting in ("I", "II"):
+        det = build_model(heights, setting).detector
+        assert det.bev_pool == "heights" and det.heights == Z
+        assert det.bev_cnn[0].weight.shape[1] == Z * build_model(lite, setting).detector.bev_cnn[0].weight.shape[1]
+    assert build_model(lite, "I").detector.bev_pool == "mean"
+    with pytest.raises(ValueError, match="det.bev_pool"):
+        validate(override(lite, "det.bev_pool", "max"))

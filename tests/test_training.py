@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from ocsop_lite.config import get_config
+from ocsop_lite.config import get_config, override
 from ocsop_lite.data.dataset import SemanticKITTIDataset, collate
 from ocsop_lite.model.ocsop import build_model
 from ocsop_lite.checkpoint import CheckpointError, load_checkpoint, load_into, model_from_checkpoint
@@ -105,6 +105,17 @@ def test_load_shared_puts_stage1_of_III_into_I(tmp_path, ssc_train):
     other = dataclasses.replace(cfg, unet=dataclasses.replace(cfg.unet, channels=(c0, c1 - 8, c2)))
     with pytest.raises(CheckpointError, match="another config"):
         load_shared(build_model(other, "I"), ck, other)
+    # the detector's own fields do not matter for a checkpoint without a detector (stage 1 of III):
+    # an arm with another head branches from the same stage 1 ...
+    heights = override(cfg, "det.bev_pool", "heights")
+    model = build_model(heights, "I", seed=5)
+    assert load_shared(model, ck, heights) == ["detector", "fusion"]
+    assert same(params_of(model), ck["model"], "edd.") and same(params_of(model), ck["model"], "unet.")
+    # ... but they do for one with a detector, named in the error
+    ck_i = {**ck, "model": build_model(cfg, "I", seed=5).state_dict(), "setting": "I"}
+    with pytest.raises(CheckpointError, match="det.bev_pool"):
+        load_into(build_model(heights, "I", seed=5), ck_i, heights)
+    load_into(build_model(cfg, "I", seed=6), ck_i, cfg)
 
 
 def test_configure_stage_flags():
@@ -208,7 +219,7 @@ def test_bad_checkpoints_are_named(tmp_path, ssc_train):
 DDP_SCRIPT = r"""
 import os, sys, torch, torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
-from ocsop_lite.config import get_config
+from ocsop_lite.config import get_config, override
 from ocsop_lite.data.dataset import SemanticKITTIDataset, collate
 from ocsop_lite.model.ocsop import build_model
 from ocsop_lite.training import train_stage

@@ -37,6 +37,11 @@ The paper does not say, we chose (and why):
     heatmap is still flat. At most K GT cells are inserted (documented clipping);
     duplicates of a peak already in the set are not inserted twice.
   * detection_loss returns the four unweighted terms; the trainer applies cfg.loss.det_*.
+  * ``bev_pool="heights"`` (a diagnostic we added, not the paper; default "mean", the paper):
+    instead of averaging F3D over its Z' layers, the BEV CNN reads them all, stacked as
+    channels (C * Z' inputs, channel c * Z' + z holding layer z of channel c). The mean keeps
+    only what a column holds on average; the stack lets the first convolution weigh each
+    height (where a car's roof is, where the road is). See ``bev_input`` and docs/chain.md.
 Depends on torch only.
 """
 from __future__ import annotations
@@ -46,6 +51,19 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 HEATMAP_BIAS = -2.19          # CenterNet / CenterPoint: sigmoid(-2.19) = 0.1
+BEV_POOLS = ("mean", "heights")   # how F3D's Z' layers become the BEV map (module doc)
+
+
+def bev_input(f3d: torch.Tensor, pool: str = "mean") -> torch.Tensor:
+    """F3D (B, C, X', Y', Z') -> the BEV CNN's input: (B, C, X', Y') the mean over Z' ("mean",
+    the paper), or (B, C * Z', X', Y') every layer as a channel, channel c * Z' + z = layer z of
+    channel c ("heights")."""
+    if pool == "mean":
+        return f3d.mean(dim=4)                                # (B, C, X', Y'): average pooling over Z'
+    if pool == "heights":
+        B, C, X, Y, Z = f3d.shape
+        return f3d.permute(0, 1, 4, 2, 3).reshape(B, C * Z, X, Y)   # (B, C, Z', X', Y') -> (B, C * Z', X', Y')
+    raise ValueError(f"bev_pool must be one of {BEV_POOLS}, got {pool!r}")
 
 
 def _check_gt(gt_boxes, gt_labels, B: int, num_classes: int):
@@ -179,13 +197,18 @@ class BEVDetector(nn.Module):
 
     def __init__(self, *, in_channels: int, num_classes: int = 3, bev_channels: int = 32, bev_layers: int = 3,
                  mlp_hidden: int = 64, top_k: int = 50, grid_origin=(0.0, -25.6, -2.0), cell_size: float = 0.8,
-                 z_range=(-2.0, 4.4), z_ref: float = -1.0):
+                 z_range=(-2.0, 4.4), z_ref: float = -1.0, bev_pool: str = "mean", heights: int = 1):
         super().__init__()
         assert bev_layers >= 1 and top_k >= 1 and num_classes >= 1, "bev_layers, top_k, num_classes must be >= 1"
+        if bev_pool not in BEV_POOLS:
+            raise ValueError(f"bev_pool must be one of {BEV_POOLS}, got {bev_pool!r}")
+        if heights < 1:
+            raise ValueError(f"heights (F3D's Z' layers, read by bev_pool='heights') must be >= 1, got {heights}")
+        self.bev_pool, self.heights = bev_pool, int(heights)
         self.num_classes, self.top_k = num_classes, top_k
         self.grid_origin, self.cell_size = tuple(float(v) for v in grid_origin), float(cell_size)
         self.z_range, self.z_ref = tuple(z_range), float(z_ref)   # z_ref: typical object-centre height (KITTI cars ~ -1 m)
-        layers, c = [], in_channels
+        layers, c = [], in_channels * (self.heights if bev_pool == "heights" else 1)
         for _ in range(bev_layers):                           # shallow 2D CNN
             layers += [nn.Conv2d(c, bev_channels, 3, padding=1, bias=False),
                        nn.GroupNorm(min(8, bev_channels), bev_channels), nn.ReLU(inplace=True)]
@@ -202,7 +225,9 @@ class BEVDetector(nn.Module):
         if f3d.dim() != 5:
             raise ValueError(f"f3d: expected (B, C, X', Y', Z'), got {tuple(f3d.shape)}")
         B, C, X, Y, Z = f3d.shape
-        bev = self.bev_cnn(f3d.mean(dim=4))                   # (B, Cb, X, Y): average pooling over Z
+        if self.bev_pool == "heights" and Z != self.heights:
+            raise ValueError(f"f3d: bev_pool='heights' was built for {self.heights} Z' layers, got {tuple(f3d.shape)}")
+        bev = self.bev_cnn(bev_input(f3d, self.bev_pool))     # (B, Cb, X, Y)
         heatmap = self.heatmap_head(bev)                      # (B, 1, X, Y) logits
         with torch.no_grad():
             peak_scores, peaks = extract_peaks(heatmap, self.top_k)           # (B, K), (B, K, 2)

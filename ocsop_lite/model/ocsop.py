@@ -318,7 +318,8 @@ def build_detector(cfg: Config, setting: str) -> nn.Module:
     return BEVDetector(in_channels=cfg.edd.feat_channels if spec.dual_decoder else cfg.unet.channels[0],
                        num_classes=len(d.classes), bev_channels=d.bev_channels, bev_layers=d.bev_layers,
                        mlp_hidden=d.mlp_hidden, top_k=d.top_k, grid_origin=g.origin, cell_size=g.lift_voxel_size,
-                       z_range=(g.origin[2], g.origin[2] + g.lift_dims[2] * g.lift_voxel_size))
+                       z_range=(g.origin[2], g.origin[2] + g.lift_dims[2] * g.lift_voxel_size),
+                       bev_pool=d.bev_pool, heights=g.lift_dims[2])
 
 
 def build_fusion(cfg: Config, setting: str) -> nn.Module:
