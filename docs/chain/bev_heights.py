@@ -8,7 +8,11 @@ seed and paired.  Prints one JSON object.
     mkdir -p RUN/hts_seedS/runs/seedS && cp -r RUN/edd_seedS/runs/seedS/stage1 RUN/hts_seedS/runs/seedS/
     python -m ocsop_lite ablation --data DATA --out RUN/hts_seedS --seeds 1 --first-seed S --stream \
         --threads 1 --arms I "I (no fusion)" --resume --set det.bev_pool=heights
-    python docs/chain/bev_heights.py RUN/edd_seed{0,1,2} -- RUN/hts_seed{0,1,2}
+    python docs/chain/bev_heights.py RUN/edd_seed{0,1,2} -- RUN/hts_seed{0,1,2}          > bev_heights.json
+
+The same along the depth estimate (section 7's estimate runs, both with --set edd.lift_depth=estimate):
+
+    python docs/chain/bev_heights.py RUN/est_seed{0,1,2} -- RUN/hest_seed{0,1,2}         > bev_heights_estimate.json
 
 ``--resume`` takes the copied stage 1 as it is (its weights: the stage-1 checkpoints' sha256 are
 compared below), so per seed one thing changes: the head's input, hence its first convolution
