@@ -472,3 +472,6 @@ def test_bev_pool_reaches_the_head_and_is_validated(lite):
     assert build_model(lite, "I").detector.bev_pool == "mean"
     with pytest.raises(ValueError, match="det.bev_pool"):
         validate(override(lite, "det.bev_pool", "max"))
+    from ocsop_lite.config import BEV_POOLS
+    from ocsop_lite.model.detector import BEV_POOLS as MODEL_BEV_POOLS   # detector.py depends on torch only
+    assert BEV_POOLS == MODEL_BEV_POOLS

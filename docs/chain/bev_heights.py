@@ -25,8 +25,7 @@ import json
 import sys
 from pathlib import Path
 
-from runs import by_seed, detection, scores, summary
-from runs import paired as paired_figures
+from runs import by_seed, paired_by_seed, scores_and_detection, summary
 
 cut = sys.argv.index("--")
 old_dirs, new_dirs = [Path(p) for p in sys.argv[1:cut]], [Path(p) for p in sys.argv[cut + 1:]]
@@ -34,13 +33,7 @@ old = [json.load(open(p / "ablation.json")) for p in old_dirs]      # the mean o
 new = [json.load(open(p / "ablation.json")) for p in new_dirs]      # the Z' layers as channels
 
 
-def figures(r):
-    """``runs.scores`` and, where the record has them, the detector's figures after stages 2 and 3."""
-    f = scores(r)
-    for when in ("after_stage2", "after_stage3"):
-        for k, v in (detection(r, when) or {}).items():
-            f[f"{k} {when}"] = v
-    return f
+figures = scores_and_detection
 
 
 def stage1_sha(run_dir, seed):
@@ -64,7 +57,7 @@ for arm in rec_old:
 
 
 def paired(name, a, b):
-    out["paired"][name] = paired_figures([a[s] for s in seeds], [b[s] for s in seeds], figures)
+    out["paired"][name] = paired_by_seed(a, b, seeds, figures)
 
 
 paired("I: heights - mean", rec_new["I"], rec_old["I"])

@@ -19,8 +19,7 @@ import json
 import sys
 from pathlib import Path
 
-from runs import by_seed, detection, scores, summary
-from runs import paired as paired_figures
+from runs import by_seed, paired_by_seed, scores_and_detection, summary
 
 ROOT = Path(__file__).resolve().parents[2]
 shipped = json.load(open(ROOT / "docs" / "ablation" / "ablation.json"))
@@ -30,13 +29,7 @@ new = [json.load(open(p)) for p in sys.argv[cut + 1:]]      # the lifting along 
 
 
 
-def figures(r):
-    """``runs.scores`` and, where the record has them, the detector's figures after stages 2 and 3."""
-    f = scores(r)
-    for when in ("after_stage2", "after_stage3"):
-        for k, v in (detection(r, when) or {}).items():
-            f[f"{k} {when}"] = v
-    return f
+figures = scores_and_detection
 
 
 seeds = sorted({r["seed"] for d in new for r in d["records"]["I"]})
@@ -56,7 +49,7 @@ for arm in rec_new:
 
 
 def paired(name, a, b):
-    out["paired"][name] = paired_figures([a[s] for s in seeds], [b[s] for s in seeds], figures)
+    out["paired"][name] = paired_by_seed(a, b, seeds, figures)
 
 
 for arm in rec_new:

@@ -50,7 +50,6 @@ from ocsop_lite.training import batches, lr_at, stage_loss  # noqa: E402
 def true_class_shares(target: torch.Tensor, lift_dims) -> torch.Tensor:
     """Labels (B, X, Y, Z) of the output grid -> (B, 20, X', Y', Z'): the share of each lifting
     voxel's output voxels in each class (255 in none)."""
-    B = target.shape[0]
     known = target != 255
     onehot = F.one_hot(torch.where(known, target, torch.zeros_like(target)).long(), 20).float()   # (B, X, Y, Z, 20)
     onehot = onehot * known[..., None]
@@ -121,19 +120,14 @@ class OracleDetector(torch.nn.Module):
     select_boxes = OCSOP.select_boxes
 
 
-def main(data, seed, steps=None, inp="classes", pool="mean"):
-    make_input, channels = INPUTS[inp]
-    cfg = get_config("lite")
-    cfg = dataclasses.replace(cfg, det=dataclasses.replace(cfg.det, bev_pool=pool))
-    steps = cfg.train.steps[1] if steps is None else steps
-    # setting I's head from the one place it is wired; build_detector reads its input width from
-    # edd.feat_channels (F3D's width), here the oracle input's
-    wide = dataclasses.replace(cfg, edd=dataclasses.replace(cfg.edd, feat_channels=channels))
-    det = _seeded(seed, "detector", lambda: build_detector(wide, "I"))
-    model = OracleDetector(det, cfg, make_input)
+def train_and_score(model, det, cfg, data, seed, steps) -> dict:
+    """Train ``det`` (the head inside ``model``, its only trainable part) as stage 2 does for
+    ``steps`` steps and score ``model`` on the validation frames of ``data``: {"train_seconds",
+    "after_stage2", "loss_last10"}. The protocol of the module docstring; predicted_detector.py
+    uses it too."""
     _, _, val = datasets(cfg, data, train=False)
     stream = SyntheticStream(cfg, seed, reuse=cfg.train.det_stream_reuse)   # the det stream's scenes, targets made
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    opt = torch.optim.AdamW(det.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     t0, losses = time.perf_counter(), []
     model.train()
     for step, batch in batches(stream, 1, seed, 2, 0, collate, num_workers=1):
@@ -144,15 +138,28 @@ def main(data, seed, steps=None, inp="classes", pool="mean"):
         loss = stage_loss(model(batch, stage=2), batch, cfg, 2, detector=det)
         opt.zero_grad(set_to_none=True)
         loss["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+        torch.nn.utils.clip_grad_norm_(det.parameters(), cfg.train.grad_clip)
         opt.step()
         losses.append({k: round(float(v.detach()), 4) for k, v in loss.items()})
     train_s = time.perf_counter() - t0
-    res = detection_summary(evaluate_detection(model, val, collate, cfg))
-    return {"seed": seed, "steps": steps, "train_seconds": round(train_s, 1),
-            "input": inp, "bev_pool": pool, "after_stage2": res,
-            "loss_last10": {k: round(sum(x[k] for x in losses[-10:]) / len(losses[-10:]), 4) for k in losses[-1]}
-            if losses else {}}
+    tail = losses[-10:]
+    return {"train_seconds": round(train_s, 1),
+            "after_stage2": detection_summary(evaluate_detection(model, val, collate, cfg)),
+            "loss_last10": {k: round(sum(x[k] for x in tail) / len(tail), 4) for k in tail[-1]} if tail else {}}
+
+
+def main(data, seed, steps=None, inp="classes", pool="mean"):
+    make_input, channels = INPUTS[inp]
+    cfg = get_config("lite")
+    cfg = dataclasses.replace(cfg, det=dataclasses.replace(cfg.det, bev_pool=pool))
+    steps = cfg.train.steps[1] if steps is None else steps
+    # setting I's head from the one place it is wired; build_detector reads its input width from
+    # edd.feat_channels (F3D's width), here the oracle input's
+    wide = dataclasses.replace(cfg, edd=dataclasses.replace(cfg.edd, feat_channels=channels))
+    det = _seeded(seed, "detector", lambda: build_detector(wide, "I"))
+    model = OracleDetector(det, cfg, make_input)
+    return {"seed": seed, "steps": steps, **train_and_score(model, det, cfg, data, seed, steps),
+            "input": inp, "bev_pool": pool}
 
 
 if __name__ == "__main__":

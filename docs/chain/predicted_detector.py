@@ -14,7 +14,6 @@ The III model is frozen (eval mode, no gradient): only the head learns, as in
 import dataclasses
 import json
 import sys
-import time
 
 from ocsop_lite import threads
 
@@ -24,15 +23,10 @@ threads.configure(1)
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from oracle_detector import OracleDetector  # noqa: E402
+from oracle_detector import OracleDetector, train_and_score  # noqa: E402
 from ocsop_lite.checkpoint import model_from_checkpoint  # noqa: E402
 from ocsop_lite.config import get_config  # noqa: E402
-from ocsop_lite.data.dataset import collate  # noqa: E402
-from ocsop_lite.data.synthetic.stream import SyntheticStream  # noqa: E402
-from ocsop_lite.experiments import datasets, detection_summary  # noqa: E402
-from ocsop_lite.inference import evaluate_detection  # noqa: E402
 from ocsop_lite.model.ocsop import _seeded, build_detector  # noqa: E402
-from ocsop_lite.training import batches, lr_at, stage_loss  # noqa: E402
 
 
 class PredictedDetector(OracleDetector):
@@ -66,28 +60,8 @@ def main(data, seed, checkpoint, steps=None, pool="mean"):
     wide = dataclasses.replace(cfg, edd=dataclasses.replace(cfg.edd, feat_channels=20))
     det = _seeded(seed, "detector", lambda: build_detector(wide, "I"))
     model = PredictedDetector(det, cfg, ssc)
-    _, _, val = datasets(cfg, data, train=False)
-    stream = SyntheticStream(cfg, seed, reuse=cfg.train.det_stream_reuse)
-    opt = torch.optim.AdamW(det.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
-    t0, losses = time.perf_counter(), []
-    model.train()
-    for step, batch in batches(stream, 1, seed, 2, 0, collate, num_workers=1):
-        if step >= steps:
-            break
-        for group in opt.param_groups:
-            group["lr"] = lr_at(step, steps, cfg)
-        loss = stage_loss(model(batch, stage=2), batch, cfg, 2, detector=det)
-        opt.zero_grad(set_to_none=True)
-        loss["total"].backward()
-        torch.nn.utils.clip_grad_norm_(det.parameters(), cfg.train.grad_clip)
-        opt.step()
-        losses.append({k: round(float(v.detach()), 4) for k, v in loss.items()})
-    train_s = time.perf_counter() - t0
-    res = detection_summary(evaluate_detection(model, val, collate, cfg))
-    return {"seed": seed, "steps": steps, "train_seconds": round(train_s, 1), "bev_pool": pool,
-            "input": "softmax of a frozen III (=SSC) model, averaged to the lifting grid (B, 20, 64, 64, 8)",
-            "after_stage2": res,
-            "loss_last10": {k: round(sum(x[k] for x in losses[-10:]) / len(losses[-10:]), 4) for k in losses[-1]}}
+    return {"seed": seed, "steps": steps, **train_and_score(model, det, cfg, data, seed, steps), "bev_pool": pool,
+            "input": "softmax of a frozen III (=SSC) model, averaged to the lifting grid (B, 20, 64, 64, 8)"}
 
 
 if __name__ == "__main__":

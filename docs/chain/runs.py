@@ -1,8 +1,9 @@
 """What the run-summary scripts of docs/chain (stage2_budget.py, det_reuse.py, total_budget.py)
 share: records of an arm by seed, mean / sample std over seeds, paired differences by the
 ablation's rule (``report_tables.paired_difference``), ``scores``, the figures that
-total_budget.py and stage3_budget.py report (the others pick their own), and ``detection``,
-the detector's figures of a record that stage3_budget.py and stage3_choices.py compare."""
+total_budget.py and stage3_budget.py report (the others pick their own), ``detection``,
+the detector's figures of a record that stage3_budget.py and stage3_choices.py compare, and
+``scores_and_detection``, both together, which depth_link.py and bev_heights.py report."""
 import statistics as st
 
 from ocsop_lite.report_tables import paired_difference
@@ -22,6 +23,16 @@ def detection(r, when) -> dict | None:
     "after_stage3"), None where the record has none."""
     d = (r.get("detection") or {}).get(when)
     return None if d is None else {"candidate recall": d["candidate_recall"], "car bev ap loose": d["car_bev_ap_loose"]}
+
+
+def scores_and_detection(r) -> dict:
+    """``scores`` and, where the record has them, the ``detection`` figures after stages 2 and 3,
+    named "<figure> <after_stage2 | after_stage3>"."""
+    f = scores(r)
+    for when in ("after_stage2", "after_stage3"):
+        for k, v in (detection(r, when) or {}).items():
+            f[f"{k} {when}"] = v
+    return f
 
 
 def by_seed(docs, arm) -> dict:
@@ -45,3 +56,8 @@ def paired(a, b, figures) -> dict:
     """Per-seed differences a - b of every figure both records have (lists of records, one per seed)."""
     fa, fb = [figures(x) for x in a], [figures(y) for y in b]
     return {k: paired_difference([x[k] for x in fa], [y[k] for y in fb]) for k in fa[0] if k in fb[0]}
+
+
+def paired_by_seed(a, b, seeds, figures) -> dict:
+    """``paired`` of two {seed: record} maps (``by_seed``) over ``seeds``."""
+    return paired([a[s] for s in seeds], [b[s] for s in seeds], figures)
