@@ -141,7 +141,7 @@ class EDDConfig:
     feat_channels: int = 16          # C: content feature channels lifted to 3D
     lift_scales: tuple[int, ...] = (2, 4, 8)   # decoder output strides used for lifting (summed)
     depth_bins: int = 32             # D
-    depth_min: float = 2.0           # metres (camera z); the volume starts ~2-3 m ahead of cam-2
+    depth_min: float = 2.0           # metres (camera z); few in-view voxel centres lie nearer (the nearest ~0.9 m)
     depth_max: float = 60.0          # metres; the farthest in-view voxel is ~50.5 m ahead, so the last bins stay unread
     depth_spacing: str = "lid"       # "uniform" | "lid" (CaDDN) | "sid" (spacing-increasing)
     # which depth distribution the soft lifting reads (settings I-III): "edd" = the EDD's own

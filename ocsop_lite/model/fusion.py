@@ -36,11 +36,13 @@ The paper does not say, we chose (and why):
   * Fusion = splat + conv + residual: every token is written onto the latent voxels of
     its box footprint (box enlarged by ``footprint_margin`` metres; per voxel, the fraction
     of 4 x 4 BEV sub-points inside the rotated rectangle times the fraction of the voxel's
-    height the box covers, so a 4.5 m car still touches a 3.2 m voxel grid); overlapping
-    boxes are averaged. latent' = latent + occ * conv([latent, splat]), occ = the summed
-    footprint clipped to 1: voxels outside every footprint, and samples with zero boxes,
-    are left exactly as they were. The last conv is zero-initialised (fusion starts as the
-    identity, so stage 3 starts from stage 1's prediction).
+    height the box covers, so a 4.5 m car still touches a 3.2 m voxel grid); where the
+    summed footprint exceeds 1 the splat is divided by it (overlapping boxes averaged),
+    below 1 the weights add up. latent' = latent + occ * conv([latent, splat]), occ = the
+    summed footprint clipped to 1: voxels outside every footprint, and samples with zero
+    boxes, are left exactly as they were. The last conv is zero-initialised (the fusion
+    starts as the identity: stage 3 starts from the prediction of the backbone as stage 2
+    left it, which stage 2 trains too, cfg.train.stage2_backbone).
   * Setting II uses the same MLP, splat, conv and masked residual, without attention.
 Depends on torch and math only.
 """
@@ -259,7 +261,7 @@ class _SplatFusion(nn.Module):
         w = box_footprint(boxes.reshape(B * Q, 7), (X, Y, Z), self.grid_origin, self.voxel_size, self.margin)
         w = w.reshape(B, Q, X, Y, Z) * mask[:, :, None, None, None].to(w.dtype)    # (B, Q, X, Y, Z)
         total = w.sum(1)                                      # (B, X, Y, Z)
-        splat = torch.einsum("bqd,bqxyz->bdxyz", tokens, w) / total.clamp(min=1.0)[:, None]  # average overlaps
+        splat = torch.einsum("bqd,bqxyz->bdxyz", tokens, w) / total.clamp(min=1.0)[:, None]  # averaged where the sum > 1
         return splat, total.clamp(max=1.0)[:, None]
 
     def residual(self, latent, splat, occ):
