@@ -250,18 +250,21 @@ def _killed_by_signal(r: subprocess.CompletedProcess) -> bool:
 def test_ddp_two_processes_keep_identical_parameters(tmp_path):
     """Two gloo ranks, one DDP step: the parameters are equal on both ranks and have moved.
 
-    One retry, only when a rank died by a signal and printed no result: in one CI run of 20
+    Up to two retries, on another port, only when a rank died by a signal: in one CI run of 20
     or so, rank 1 aborted inside torch ("terminate called without an active exception",
-    SIGABRT) after the step, which ten reruns here never repeated.  A wrong result, an error
-    exit or a second death fails the test."""
+    SIGABRT) after the step, which ten reruns here never repeated; in round 12 a CI run beside
+    a training job (load above 2 on 2 cores) saw rank 0 abort the same way during its step and
+    the test fail with the one retry it then allowed, while three direct runs of the same script
+    beside the same job passed.  A killed run is no evidence either way; a wrong result
+    or an error exit of a run no signal killed, or a third death, fails the test."""
     script = tmp_path / "ddp.py"
     script.write_text(DDP_SCRIPT)
     env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1")
-    for attempt, port in enumerate(("29517", "29527")):
+    for attempt, port in enumerate(("29517", "29527", "29537")):
         cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
                "--master_port", port, str(script), str(SAMPLES / "semantic_kitti"), str(tmp_path / f"run{attempt}")]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
-        if attempt == 0 and _killed_by_signal(r) and "IDENTICAL" not in r.stdout:
+        if attempt < 2 and _killed_by_signal(r):
             continue
         break
     assert r.returncode == 0, r.stderr[-3000:]
