@@ -18,30 +18,28 @@ import json
 import sys
 from pathlib import Path
 
-from runs import by_seed, scores_and_detection
+from runs import by_seed, paired_by_seed, scores_and_detection
 
 ROOT = Path(__file__).resolve().parents[2]
+SHIPPED = "shipped ablation, seeds 0-2 (200 stage-3 steps, another machine)"
 doc = json.load(open(sys.argv[1]))
 shipped = json.load(open(ROOT / "docs" / "ablation" / "ablation.json"))
 arms = ("I", "III (=SSC)", "I (no fusion)", "I (GT boxes)")
 recs = {a: by_seed([doc], a) for a in arms}
+fig = {a: {s: scores_and_detection(r) for s, r in recs[a].items()} for a in arms}
 seeds = sorted(recs["I"])
 same_start = all(recs["I"][s]["start_sha256"] == recs["III (=SSC)"][s]["start_sha256"] for s in seeds)
 out = {"seeds": seeds, "steps": doc["steps"], "same_start_weights": same_start, "arms": {}, "differences": {},
-       "shipped ablation, mean over seeds 0-2 (200 stage-3 steps, another machine)": {}}
+       SHIPPED: {}}
 for a in arms:
     for s in seeds:
-        r = recs[a][s]
-        out["arms"][f"{a}, seed {s}"] = {k: round(v, 3) for k, v in scores_and_detection(r).items()}
-        out["arms"][f"{a}, seed {s}"]["train seconds"] = r.get("train_seconds")
+        out["arms"][f"{a}, seed {s}"] = {k: round(v, 3) for k, v in fig[a][s].items()}
+        out["arms"][f"{a}, seed {s}"]["train seconds"] = recs[a][s].get("train_seconds")
 for name, a, b in (("I - III (=SSC)", "I", "III (=SSC)"), ("I - I (no fusion)", "I", "I (no fusion)"),
                    ("I (GT boxes) - I", "I (GT boxes)", "I")):
-    for s in seeds:
-        fa, fb = scores_and_detection(recs[a][s]), scores_and_detection(recs[b][s])
-        out["differences"][f"{name}, seed {s}"] = {k: round(fa[k] - fb[k], 3) for k in fa if k in fb}
+    for s in seeds:                        # one seed: the differences themselves (no spread to test)
+        out["differences"][f"{name}, seed {s}"] = {k: round(fig[a][s][k] - fig[b][s][k], 3)
+                                                   for k in fig[a][s] if k in fig[b][s]}
     sa, sb = by_seed([shipped], a), by_seed([shipped], b)
-    ds = [{k: scores_and_detection(sa[s])[k] - scores_and_detection(sb[s])[k]
-           for k in scores_and_detection(sb[s]) if k in scores_and_detection(sa[s])} for s in sorted(sa)]
-    out["shipped ablation, mean over seeds 0-2 (200 stage-3 steps, another machine)"][name] = {
-        k: round(sum(d[k] for d in ds) / len(ds), 3) for k in ds[0]}
+    out[SHIPPED][name] = paired_by_seed(sa, sb, sorted(sa), scores_and_detection)   # the ablation's rule
 print(json.dumps(out, indent=1))

@@ -47,13 +47,19 @@ for doc in docs:
 steps = sorted(points)
 out = {"seed": sorted({p["seed"] for p in points.values()}), "same_start_weights": len(starts) == 1,
        "points": [points[n] for n in steps], "gain per doubling": {}, "extrapolated steps to target": {}}
+
+
+def gain(k, a, b) -> float:
+    """Change of figure k from a to b steps per doubling of the steps."""
+    return (points[b][k] - points[a][k]) / math.log2(b / a)
+
+
 for k in ("lite miou", "lite miou_obj", "lite miou_bg", "official iou", "official miou", "official miou_obj",
           "official car", "depth absrel"):
-    out["gain per doubling"][k] = [round((points[b][k] - points[a][k]) / math.log2(b / a), 3)
-                                   for a, b in zip(steps, steps[1:])]
+    out["gain per doubling"][k] = [round(gain(k, a, b), 3) for a, b in zip(steps, steps[1:])]
 a, b = steps[-2], steps[-1]
 for k, target in TARGETS.items():
-    slope = (points[b][k] - points[a][k]) / math.log2(b / a)
+    slope = gain(k, a, b)
     have = points[b][k]
     out["extrapolated steps to target"][k] = {
         "target": target, "at last point": have, "last gain per doubling": round(slope, 3),
