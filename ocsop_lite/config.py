@@ -208,7 +208,8 @@ class FusionConfig:
     footprint_margin: float = 0.5    # metres added around a box when splatting back
     # stage-3 training only (our choice): each ground-truth box joins the predicted boxes fed to
     # the fusion with probability gt_mix_prob, jittered by gt_jitter = (centre x/y sigma m,
-    # centre z sigma m, log-size sigma, yaw sigma rad); its objectness is drawn uniformly in
+    # centre z sigma m, log-size s, yaw sigma rad; the size is scaled by one factor per box,
+    # exp(s * the mean of three standard normals), a log-size std of s / sqrt(3)); its objectness is drawn uniformly in
     # (obj_threshold, 1). 0 turns it off. Evaluation never sees ground truth (fusion_mode "gt" aside).
     gt_mix_prob: float = 0.5
     gt_jitter: tuple[float, float, float, float] = (0.5, 0.2, 0.1, 0.2)

@@ -64,8 +64,7 @@ def test_checks_inside_the_run_agree(quick_json):
     assert c["deformable_attention_max_abs"] < 1e-4
     assert c["nms_python_loop_same_keep"] and c["nms_kept"] == 20
     assert quick_json["kept_boxes"] == 20
-    if "iou_vs_shapely_max_abs" in c:
-        assert c["iou_vs_shapely_max_abs"] < 1e-6
+    assert c["iou_vs_shapely_max_abs"] < 1e-6                      # shapely is a test dependency
 
 
 def test_street_candidates_give_exactly_the_cars():
@@ -84,6 +83,8 @@ def test_python_loop_nms_matches_the_package():
     boxes = bench.random_boxes(40, spread=12.0, seed=1).double()
     scores = torch.rand(40, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
     assert torch.equal(bench.nms_python_loop(boxes, scores, 0.3), nms_rotated(boxes, scores, 0.3))
+    # and with an IoU the package does not compute (shapely polygons), so the loop is independent
+    assert torch.equal(bench.nms_python_loop(boxes, scores, 0.3, iou_fn=shapely_iou), nms_rotated(boxes, scores, 0.3))
 
 
 def test_byte_and_flop_counters_on_known_ops():

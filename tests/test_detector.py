@@ -68,21 +68,49 @@ def test_encode_decode_round_trip():
                           torch.zeros(20), atol=1e-4)
 
 
-def test_heatmap_targets_against_loop():
+def _centernet_radius(h: float, w: float, min_overlap: float = 0.1) -> float:
+    """CenterNet's gaussian_radius written out in plain floats: the smallest of its three cases
+    (each the larger root of its quadratic, halved as CenterNet's code does), in cells."""
+    o = min_overlap
+    r1 = ((h + w) + math.sqrt((h + w) ** 2 - 4 * w * h * (1 - o) / (1 + o))) / 2
+    r2 = (2 * (h + w) + math.sqrt((2 * (h + w)) ** 2 - 16 * (1 - o) * w * h)) / 2
+    a3, b3, c3 = 4 * o, -2 * o * (h + w), (o - 1) * w * h
+    r3 = (b3 + math.sqrt(b3 ** 2 - 4 * a3 * c3)) / 2
+    return min(r1, r2, r3)
+
+
+def test_gaussian_radius_hand_computed():
+    # car 4.5 x 1.8 m at 0.8 m cells = 5.625 x 2.25 cells: case 3, b = -0.2 * 7.875 = -1.575,
+    # c = -0.9 * 12.656 = -11.391, (b + sqrt(b^2 - 1.6 c)) / 2 = (-1.575 + 4.550) / 2 = 1.4877
+    assert float(gaussian_radius(torch.tensor([5.625]), torch.tensor([2.25]))) == pytest.approx(1.48767, abs=1e-4)
+    gen = torch.Generator().manual_seed(3)
+    lw = torch.rand(200, 2, generator=gen) * 20 + 0.2
+    got = gaussian_radius(lw[:, 0], lw[:, 1])
+    ref = torch.tensor([_centernet_radius(float(a), float(b)) for a, b in lw])
+    assert torch.allclose(got, ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("min_sigma", [0.1, 0.8])
+def test_heatmap_targets_against_loop(min_sigma):
     boxes = torch.tensor([[10.0, 0.0, -1, 4.5, 1.8, 1.5, 0.2], [11.5, 1.0, -1, 0.7, 0.6, 1.7, 0],
+                          [30.0, -8.0, -1, 9.0, 2.6, 3.2, 0.0],          # truck: radius 2.46 cells
                           [80.0, 0.0, -1, 4.0, 2.0, 1.5, 0.0]])          # last: outside the grid
-    hm = heatmap_targets([boxes, boxes[:0]], 64, 64, ORIGIN, 0.8, min_sigma=0.8)
+    hm = heatmap_targets([boxes, boxes[:0]], 64, 64, ORIGIN, 0.8, min_sigma=min_sigma)
     assert hm.shape == (2, 1, 64, 64) and hm[1].max() == 0
     ref = torch.zeros(64, 64)
-    for b in boxes[:2]:
+    sigmas = []
+    for b in boxes[:3]:
         cx, cy = math.floor(b[0] / 0.8), math.floor((b[1] + 25.6) / 0.8)
-        r = float(gaussian_radius(b[3:4] / 0.8, b[4:5] / 0.8))
-        sigma = max(0.8, (2 * math.floor(r) + 1) / 6)
+        r = _centernet_radius(float(b[3]) / 0.8, float(b[4]) / 0.8)
+        sigma = max(min_sigma, (2 * math.floor(r) + 1) / 6)          # CenterPoint's rule
+        sigmas.append(sigma)
         for i in range(64):
             for j in range(64):
                 ref[i, j] = max(ref[i, j], math.exp(-((i - cx) ** 2 + (j - cy) ** 2) / (2 * sigma ** 2)))
+    if min_sigma < 0.5:                      # the radius decides every sigma: 3/6, 1/6, 5/6
+        assert sigmas == pytest.approx([0.5, 1 / 6, 5 / 6])
     assert torch.allclose(hm[0, 0], ref, atol=1e-6)
-    assert hm[0, 0, 12, 32] == 1.0 and (hm == 1.0).sum() == 2
+    assert hm[0, 0, 12, 32] == 1.0 and (hm == 1.0).sum() == 3
 
 
 def test_forward_shapes_and_gt_insertion():

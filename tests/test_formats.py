@@ -1,6 +1,8 @@
 """Formats: bit-exact round trips, packbits order, bad input, and the real KITTI samples."""
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 import pytest
 
@@ -124,6 +126,9 @@ def test_velodyne_depth_round_trip(tmp_path):
     pts = rng.normal(size=(1000, 4)).astype(np.float32)
     sk.write_velodyne(tmp_path / "a.bin", pts)
     assert np.array_equal(sk.read_velodyne(tmp_path / "a.bin"), pts)
+    raw = (tmp_path / "a.bin").read_bytes()                 # KITTI's layout: little-endian float32 x, y, z, r
+    assert len(raw) == 16 * 1000 and raw[:16] == struct.pack("<4f", *pts[0].tolist())
+    assert raw[-16:] == struct.pack("<4f", *pts[-1].tolist())
     (tmp_path / "b.bin").write_bytes(b"\0" * 18)
     with pytest.raises(DataFormatError, match="multiple of 16"):
         sk.read_velodyne(tmp_path / "b.bin")

@@ -25,18 +25,21 @@ def _top(module: str) -> str:
     return parts[1] if parts[0] == "ocsop_lite" and len(parts) > 1 else parts[0]
 
 
-def _targets(path: Path) -> list[str]:
-    """Package-internal imports of one file, as dotted names relative to ocsop_lite."""
+def _targets(path: Path, text: str | None = None) -> list[str]:
+    """Package-internal imports of one file (its source ``text``, read from ``path`` by default),
+    as dotted names relative to ocsop_lite."""
     rel = path.relative_to(PKG).with_suffix("").parts          # e.g. ('data', 'synthetic', 'frame')
     pkg = list(rel[:-1]) if rel[-1] != "__init__" else list(rel[:-1])
     out = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(ast.parse(path.read_text() if text is None else text)):
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 base = pkg[: len(pkg) - (node.level - 1)] if node.level > 1 else pkg
                 mod = ".".join(base + ([node.module] if node.module else []))
                 names = [mod] if node.module else [".".join(base + [a.name]) for a in node.names]
                 out += [n for n in names if n]
+            elif node.module == "ocsop_lite":                   # from ocsop_lite import cli, commands
+                out += [a.name for a in node.names]
             elif node.module and node.module.split(".")[0] == "ocsop_lite":
                 out.append(".".join(node.module.split(".")[1:]))
         elif isinstance(node, ast.Import):
@@ -67,6 +70,9 @@ def test_imports_point_downward():
     assert not bad, "\n".join(bad)
 
 
-def test_the_checker_sees_relative_and_absolute_imports(tmp_path):
+def test_the_checker_sees_relative_and_absolute_imports():
     assert "checkpoint" in _targets(PKG / "training.py")
     assert any(t.startswith("data.") or t == "data" for t in _targets(PKG / "experiments.py"))
+    src = ("from ocsop_lite import cli, commands\nimport ocsop_lite.report\nfrom ocsop_lite.bench import run\n"
+           "from . import viz\nfrom .experiments import demo\nimport numpy\nfrom torch import nn\n")
+    assert _targets(PKG / "training.py", src) == ["cli", "commands", "report", "bench", "viz", "experiments"]

@@ -304,6 +304,42 @@ def test_stage3_training_mixes_jittered_ground_truth_boxes(lite):
     assert torch.allclose(ratio, ratio[:, :1].expand_as(ratio))            # one scale per box: shape kept
 
 
+def test_ground_truth_jitter_has_the_stated_statistics(lite):
+    """Over 6000 ground-truth boxes: each joins with probability gt_mix_prob; centre x / y / z and
+    yaw move by zero-mean Gaussians of the configured sigmas; the size is scaled by one log-normal
+    factor per box, exp(s * mean of three standard normals), a log-size std of s / sqrt(3); the
+    objectness is uniform in (obj_threshold, 1)."""
+    import dataclasses
+
+    sxy, sz, ssize, syaw = 0.5, 0.2, 0.1, 0.2
+    c = dataclasses.replace(lite, fusion=dataclasses.replace(lite.fusion, gt_mix_prob=1.0,
+                                                              gt_jitter=(sxy, sz, ssize, syaw)))
+    model = build_model(c, "I", seed=0)
+    n = 6000
+    gen = torch.Generator().manual_seed(1)
+    gt = torch.cat([torch.rand(n, 3, generator=gen) * torch.tensor([40.0, 40.0, 2.0]) + torch.tensor([5.0, -20.0, -2.0]),
+                    torch.rand(n, 3, generator=gen) * 3 + 0.5, torch.rand(n, 1, generator=gen) * 6 - 3], 1)
+    batch = {"img": torch.zeros(1, 3, 4, 4), "boxes": [gt], "box_labels": [torch.randint(0, 3, (n,), generator=gen)]}
+    torch.manual_seed(0)
+    boxes, vectors = model.mix_gt_boxes(batch, [torch.zeros(0, 7)], [torch.zeros(0, 8 + 3 + 1)])
+    d = boxes[0] - gt
+    logs = torch.log(boxes[0][:, 3:6] / gt[:, 3:6])
+    assert torch.allclose(logs, logs[:, :1].expand_as(logs), atol=1e-5)          # one scale per box
+    want = {"x": (d[:, 0], sxy), "y": (d[:, 1], sxy), "z": (d[:, 2], sz), "log size": (logs[:, 0], ssize / 3 ** 0.5),
+            "yaw": (d[:, 6], syaw)}
+    for name, (x, sigma) in want.items():
+        # sample std of 6000 normals: relative error ~ 1 / sqrt(2 n) = 0.9 %; mean: sigma / sqrt(n) = 1.3 % of sigma
+        assert abs(float(x.std()) / sigma - 1) < 0.05, (name, float(x.std()), sigma)
+        assert abs(float(x.mean())) < 0.05 * sigma, (name, float(x.mean()))
+    o = vectors[0][:, -1]
+    thr = c.det.obj_threshold
+    assert float(o.min()) > thr and float(o.max()) < 1 and abs(float(o.mean()) - (1 + thr) / 2) < 0.02
+    half = dataclasses.replace(c, fusion=dataclasses.replace(c.fusion, gt_mix_prob=0.5))
+    torch.manual_seed(0)
+    boxes, _ = build_model(half, "I", seed=0).mix_gt_boxes(batch, [torch.zeros(0, 7)], [torch.zeros(0, 12)])
+    assert abs(boxes[0].shape[0] / n - 0.5) < 0.03                               # per box, not per frame
+
+
 # --------------------------------------------------------------------------- setting IV's depth model (issue 11)
 def _noisy(depth, seeds, cfg, **kw):
     from ocsop_lite.model.lifting import noisy_depth

@@ -307,6 +307,7 @@ def test_drive_line_of_sight_rule():
 def test_ground_height_and_kerb(unknown_frames):
     """Road surface about 1.73 m below the LiDAR (real KITTI: road scan points' median -1.68 m in
     the volume of 08/000000), in layer 1 of the grid; sidewalks raised by a kerb of 0.10-0.15 m."""
+    kerbs_checked = 0
     for frames in unknown_frames.values():
         for scene, labels, _, scan in frames:
             pts = scan["points"]
@@ -320,6 +321,7 @@ def test_ground_height_and_kerb(unknown_frames):
             if walk.sum() > 100:
                 step = np.median(w[walk, 2]) - SH.GROUND_Z
                 assert abs(step - scene.road.kerb) < 0.01 and 0.1 <= scene.road.kerb <= 0.15
+                kerbs_checked += 1
             k_road = np.argwhere(labels == SH.ROAD)[:, 2]
             assert np.isin(k_road, (1, 2)).mean() > 0.9 and (k_road == 1).mean() > 0.4
             assert set(np.unique(k_road)) <= {0, 1, 2}
@@ -327,6 +329,7 @@ def test_ground_height_and_kerb(unknown_frames):
             assert set(np.unique(k_walk)) <= {0, 1, 2, 3} and (k_walk >= 1).mean() > 0.9
             tilt_deg = np.degrees(np.arccos(np.clip(scene.tilt[2, 2], -1, 1)))
             assert tilt_deg <= np.degrees(LA.TILT_MAX) * math.sqrt(2) + 1e-9
+    assert kerbs_checked >= 1, "no frame had enough raised-sidewalk returns to measure the kerb"
 
 
 LAYOUTS = [(seed, index) for seed in (11, 12) for index in [*range(60), *range(10_000_000, 10_000_020)]]

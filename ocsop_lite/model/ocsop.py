@@ -274,8 +274,9 @@ class OCSOP(nn.Module):
 
     def mix_gt_boxes(self, batch: dict, boxes: list, vectors: list):
         """Stage-3 training: predicted boxes + each GT box with probability gt_mix_prob, jittered
-        (centre x/y, centre z: Gaussian metres; size: log-normal; yaw: Gaussian radians) with an
-        objectness uniform in (obj_threshold, 1). Draws from the global torch RNG (CPU)."""
+        (centre x/y, centre z: Gaussian metres; size: one log-normal factor per box,
+        exp(s * mean of three standard normals), log-size std s / sqrt(3); yaw: Gaussian radians)
+        with an objectness uniform in (obj_threshold, 1). Draws from the global torch RNG (CPU)."""
         sxy, sz, ssize, syaw = self.gt_jitter
         gb, gl, go = [], [], []
         for bx, lb in zip(batch["boxes"], batch["box_labels"]):
