@@ -3,8 +3,8 @@ detection steps, stage 3: 3300 joint steps) against III (=SSC) (stage 1 continue
 3300 steps), the diagnostics I (no fusion) and I (GT boxes), all branched from one stage-1
 checkpoint per seed (start weights checked equal); seeds 0, 1 and 2 (seed 0 in round 12, from
 a copy of ``ssc_curve.py``'s stage 1; seeds 1 and 2 in round 13, each training its own).
-Prints one JSON object: per seed the figures and differences, over the seeds the arms' mean /
-std and the paired differences by the ablation's rule (``runs.paired_by_seed``: a result when
+Prints one JSON object: per seed the figures, over the seeds the arms' mean / std and the
+paired differences (with their per-seed values) by the ablation's rule (``runs.paired_by_seed``: a result when
 the mean exceeds its std and every seed has the same sign).
 
     # RUNL/seed0 starts from a copy of ssc_curve.py's RUN/seed0/runs/seed0/stage1; S = 0, 1, 2
@@ -38,18 +38,13 @@ for a in arms:
     for s in seeds:
         out["arms"][f"{a}, seed {s}"] = {k: round(v, 3) for k, v in fig[a][s].items()}
         out["arms"][f"{a}, seed {s}"]["train seconds"] = recs[a][s].get("train_seconds")
-if len(seeds) > 1:
-    out["arm means"] = {a: summary([recs[a][s] for s in seeds], scores_and_detection) for a in arms}
+out["arm means"] = {a: summary([recs[a][s] for s in seeds], scores_and_detection) for a in arms}
 pairs = (("I - III (=SSC)", "I", "III (=SSC)"), ("I - I (no fusion)", "I", "I (no fusion)"),
          ("I (no fusion) - III (=SSC)", "I (no fusion)", "III (=SSC)"), ("I (GT boxes) - I", "I (GT boxes)", "I"))
-for name, a, b in pairs:
-    for s in seeds:                        # each seed's differences themselves
-        out["differences"][f"{name}, seed {s}"] = {k: round(fig[a][s][k] - fig[b][s][k], 3)
-                                                   for k in fig[a][s] if k in fig[b][s]}
-    if len(seeds) > 1:                     # over the seeds: mean, std and verdict, the ablation's rule
-        out["differences"][f"{name}, seeds {seeds[0]}-{seeds[-1]}"] = paired_by_seed(recs[a], recs[b], seeds,
-                                                                                   scores_and_detection)
+for name, a, b in pairs:                   # per-seed differences, their mean, std and verdict: the ablation's rule
+    out["differences"][f"{name}, seeds {seeds[0]}-{seeds[-1]}"] = paired_by_seed(recs[a], recs[b], seeds,
+                                                                               scores_and_detection)
     sa, sb = by_seed([shipped], a), by_seed([shipped], b)
     if sa and sb:
-        out[SHIPPED][name] = paired_by_seed(sa, sb, sorted(sa), scores_and_detection)   # the ablation's rule
+        out[SHIPPED][name] = paired_by_seed(sa, sb, sorted(sa), scores_and_detection)
 print(json.dumps(out, indent=1))
