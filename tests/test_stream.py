@@ -158,6 +158,30 @@ def test_stream_item_matches_the_disk_frame(disk_and_stream):
             assert d[j] <= 1e-5 and disk["box_labels"][j] == lab
 
 
+def test_edge_rays_switch_and_the_prefilter():
+    """Without the renderer's edge rays (the default at supersample 2) the 2 x 2 render is
+    prefiltered before the area resize: ``train.stream_edge_rays`` gives the edge-ray images
+    byte for byte (the shipped figures' training images); the two differ only as two
+    anti-aliasing rules do, with no shift (a one-pixel shift of either is farther off); the
+    depth, target and boxes do not depend on the switch."""
+    edge_cfg = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, stream_edge_rays=True))
+    for f in (1, 4):
+        plain = S.render_item(CFG, 0, f)
+        edge = S.render_item(CFG, 0, f, edge_rays=True)
+        via_cfg = S.render_item(edge_cfg, 0, f)
+        assert via_cfg["image"].tobytes() == edge["image"].tobytes()
+        for k in ("depth", "labels", "boxes", "box_labels"):
+            assert np.asarray(plain[k]).tobytes() == np.asarray(edge[k]).tobytes(), k
+        a, b = plain["image"].astype(np.float32), edge["image"].astype(np.float32)
+        d0 = np.abs(a - b).mean()
+        assert 0.1 < d0 < 8.0, d0                        # the disk tolerance of the test below
+        for shift in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            moved = np.roll(a, shift, axis=(0, 1))[2:-2, 2:-2]
+            assert np.abs(moved - b[2:-2, 2:-2]).mean() > np.abs(a - b)[2:-2, 2:-2].mean(), shift
+    with pytest.raises(ValueError, match="supersample"):
+        S.render_item(CFG, 0, 0, supersample=0, edge_rays=False)
+
+
 # --------------------------------------------------------------------------- determinism, order, workers
 def test_same_seed_same_bytes():
     a = S.render_item(CFG, 5, 2, targets=True)

@@ -920,6 +920,66 @@ def test_sensor_rays_culled_cast_equals_brute_force():
     assert set(np.unique(c[1][c[1] >= 0])) <= set(np.flatnonzero(keep))
 
 
+def _sensor_rects_reference(prims, viewpoint, rows, cols, keep=None):
+    """The per-primitive loop ``visibility.sensor_rects`` replaced (Python floats, ``math``)."""
+    lo, hi = prims.aabb()
+    vx, vy, vz = (float(v) for v in viewpoint)
+    t0 = float(V.SENSOR_TAN[0])
+    step = float((V.SENSOR_TAN[0] - V.SENSOR_TAN[1]) / (rows - 1))
+    keep = [True] * len(prims) if keep is None else np.asarray(keep, bool).tolist()
+    out = []
+    for (lx, ly, lz), (hx, hy, hz), k in zip(lo.tolist(), hi.tolist(), keep):
+        x0, y0, z0 = lx - vx, ly - vy, lz - vz
+        x1, y1, z1 = hx - vx, hy - vy, hz - vz
+        rmin = math.hypot(max(x0, 0.0, -x1), max(y0, 0.0, -y1))
+        rmax = max(math.hypot(x, y) for x in (x0, x1) for y in (y0, y1))
+        if not k or rmin > V.SENSOR_RANGE:
+            out.append([])
+            continue
+        if rmin < 1e-6:
+            tan_hi = math.inf if z1 > 0 else z1 / rmax
+            tan_lo = -math.inf if z0 < 0 else z0 / rmax
+        else:
+            tan_hi = z1 / (rmin if z1 > 0 else rmax)
+            tan_lo = z0 / (rmin if z0 < 0 else rmax)
+        r0 = min(max(math.floor((t0 - tan_hi) / step), 0), rows) if math.isfinite(tan_hi) else 0
+        r1 = min(max(math.ceil((t0 - tan_lo) / step) + 1, 0), rows) if math.isfinite(tan_lo) else rows
+        if r1 <= r0:
+            out.append([])
+        elif rmin < 1e-6:
+            out.append([(r0, r1, 0, cols)])
+        else:
+            out.append(R.column_spans(x0, x1, y0, y1, r0, r1, cols))
+    return out
+
+
+def test_sensor_rects_equal_the_per_primitive_loop():
+    """Random primitives seen from random viewpoints (some above a primitive, some out of
+    range, across the seam), then every pose of street scenes: the same rectangles."""
+    rng = np.random.default_rng(11)
+    cases = 0
+    for trial in range(60):
+        prims = _random_prims(rng, 30)
+        lo, hi = prims.aabb()
+        vps = [rng.uniform((-5, -15, -2), (35, 15, 3)), 0.5 * (lo[0] + hi[0]) + (0, 0, 3.0),
+               0.5 * (lo[1] + hi[1]) - (0, 0, 3.0), np.array([-250.0, 0.0, 0.0])]
+        for vp in vps:
+            rows, cols = int(rng.integers(2, 120)), int(rng.integers(8, 700))
+            keep = rng.random(len(prims)) < 0.8 if trial % 2 else None
+            assert V.sensor_rects(prims, vp, rows, cols, keep=keep) == _sensor_rects_reference(prims, vp, rows, cols, keep)
+            cases += 1
+    seams = above = 0
+    for index in range(3):
+        scene = LA.generate_scene(LA.frame_rng(2, index))
+        keep = V.reaches_volume(scene.lidar_prims)
+        for vp in scene.drive:
+            got = V.sensor_rects(scene.lidar_prims, vp, keep=keep)
+            assert got == _sensor_rects_reference(scene.lidar_prims, vp, V.SENSOR_ROWS, V.SENSOR_COLS, keep)
+            seams += sum(len(r) == 2 for r in got)
+            above += sum(len(r) == 1 and r[0][2:] == (0, V.SENSOR_COLS) for r in got)
+    assert cases == 240 and seams > 0 and above > 0
+
+
 def test_never_observed_matches_reference():
     rng = np.random.default_rng(8)
     lab = np.where(rng.random((10, 9, 8)) < 0.55, rng.integers(1, 20, (10, 9, 8)), 0).astype(np.uint8)

@@ -97,8 +97,11 @@ LIDAR_REFLECTIVITY = np.array([0, .7, .5, .5, .6, .6, .3, .35, .35, .12, .15, .2
 
 
 # --------------------------------------------------------------------------- stages
-def render_camera(scene: Scene, camera: Camera, rng: np.random.Generator, *, shade: bool = True) -> dict:
+def render_camera(scene: Scene, camera: Camera, rng: np.random.Generator, *, shade: bool = True,
+                  edge_rays: bool = True) -> dict:
     """The camera's picture of the scene, cast in the world frame (``Scene.world_Tr``).
+    ``edge_rays``: the renderer's own edge supersampling (``render.shade(supersample=)``), for
+    callers that supersample the whole picture themselves.
 
     Returns image (H, W, 3) uint8 (None unless ``shade``); depth (H, W) float32 z in the frame of Tr (0 = sky or beyond
     255 m); t, pid, nrm (the cast); sil (unoccluded silhouettes); hits (n, 3) the pixels' surface
@@ -113,7 +116,7 @@ def render_camera(scene: Scene, camera: Camera, rng: np.random.Generator, *, sha
     depth[depth > 255.0] = 0.0                       # beyond the KITTI depth PNG's range: no value
     image = None
     if shade:
-        image = R.shade(scene, origin, dirs, t, pid, nrm, rng, GROUND_Z)
+        image = R.shade(scene, origin, dirs, t, pid, nrm, rng, GROUND_Z, supersample=edge_rays)
     hit = np.isfinite(t)
     hits = scene.to_lidar(origin + t[hit][:, None].astype(np.float64) * dirs[hit])
     return dict(image=image, depth=depth, t=t, pid=pid, nrm=nrm, sil=sil, hits=hits, origin=origin, dirs=dirs)

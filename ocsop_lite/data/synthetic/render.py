@@ -425,11 +425,12 @@ def cast(origin, dirs, prims, rects, ground_z: float, *, normals: bool = True, m
     Oloc = np.einsum("pij,pj->pi", prims.A, o[None] - prims.centre)                 # (P, 3) float64
     O32 = Oloc.astype(np.float32)
     rays, local, pair_prim, pair_rect = [], [], [], []
+    flat_ids = np.arange(H * W, dtype=np.int64).reshape(H, W)                         # (H, W) ray ids
     for n in range(len(prims)):
         for (r0, r1, c0, c1) in rects[n]:
             if r1 <= r0 or c1 <= c0:
                 continue
-            rays.append((np.arange(r0, r1)[:, None] * W + np.arange(c0, c1)[None]).reshape(-1))   # (h*w,) flat ids
+            rays.append(flat_ids[r0:r1, c0:c1].reshape(-1))                             # (h*w,) flat ids
             local.append(dirs[r0:r1, c0:c1].reshape(-1, 3) @ A[n].T)                 # (h*w, 3) local dirs
             pair_prim.append(n)
             pair_rect.append((r0, r1, c0, c1))

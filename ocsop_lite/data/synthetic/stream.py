@@ -90,6 +90,7 @@ STREAM_INDEX_OFFSET = 1 << 32        # RNG index of stream frame i: 2^32 + i (ma
 STAGE_FRAMES = 1 << 28               # frames reserved per training stage of a unique stream
 MIN_VISIBLE_FULL_PX = 5              # as frame._kitti_objects' min_visible, in full-resolution pixels
 SEMANTIC_KITTI_TRAIN_FRAMES = 3834   # labelled train frames of SemanticKITTI: a stream's nominal epoch
+PREFILTER_SIGMA = 0.6                # render pixels: the Gaussian before the area resize when edge rays are off
 
 
 # --------------------------------------------------------------------------- pieces
@@ -178,7 +179,7 @@ def default_supersample(cfg: Config) -> int:
 
 
 def render_item(cfg: Config, seed: int, frame: int, *, supersample: int | None = None, targets: bool = True,
-                sensor: tuple[int, int] | None = None) -> dict:
+                sensor: tuple[int, int] | None = None, edge_rays: bool | None = None) -> dict:
     """Stream frame ``frame`` of ``seed`` as numpy arrays at the preset's resolution:
 
     image (H_in, W_in, 3) uint8; depth (H_in, W_in) float32 (0 = none); labels (X, Y, Z) uint8
@@ -186,10 +187,15 @@ def render_item(cfg: Config, seed: int, frame: int, *, supersample: int | None =
     float32 and box_labels (n,) int64 as the dataset returns them; sequence, camera, index (the
     RNG index), frame; timings (s).  The module docstring says how each differs from the
     on-disk frame.  ``supersample`` (None: ``default_supersample``) rays per pixel and axis;
-    ``sensor`` (rows, cols) of the drive's line-of-sight sensor (None: the on-disk one)."""
+    ``sensor`` (rows, cols) of the drive's line-of-sight sensor (None: the on-disk one);
+    ``edge_rays`` the renderer's own edge rays (None: at ``supersample`` 1, else
+    ``cfg.train.stream_edge_rays``; without them a supersampled render is prefiltered,
+    ``PREFILTER_SIGMA``; see the module docstring)."""
     seed = _check_int("seed", seed, 0)
     frame = _check_int("stream frame", frame, 0)
     supersample = default_supersample(cfg) if supersample is None else _check_int("supersample", supersample, 1)
+    if edge_rays is None:
+        edge_rays = supersample == 1 or bool(cfg.train.stream_edge_rays)
     rows, cols = (V.SENSOR_ROWS, V.SENSOR_COLS) if sensor is None else (_check_int("sensor rows", sensor[0], 2),
                                                                         _check_int("sensor cols", sensor[1], 8))
     tm = {}
@@ -203,12 +209,15 @@ def render_item(cfg: Config, seed: int, frame: int, *, supersample: int | None =
     t0 = time.perf_counter()
     P2r, Wr, Hr = render_projection(cam.P2, cfg, supersample)
     rcam = Camera(cam.name, (cam.P[0], cam.P[1], P2r, cam.P[3]), cam.Tr, (Wr, Hr))
-    c = F.render_camera(scene, rcam, rng)                                          # (Hr, Wr) images
+    c = F.render_camera(scene, rcam, rng, edge_rays=edge_rays)                     # (Hr, Wr) images
     H_in, W_in = cfg.image.input_hw
     if supersample > 1:
         import cv2
 
-        image = cv2.resize(c["image"], (W_in, H_in), interpolation=cv2.INTER_AREA)   # (H_in, W_in, 3) box mean
+        image = c["image"]
+        if not edge_rays:                                                           # (Hr, Wr, 3) prefiltered
+            image = cv2.GaussianBlur(image, (0, 0), PREFILTER_SIGMA, borderType=cv2.BORDER_REFLECT_101)
+        image = cv2.resize(image, (W_in, H_in), interpolation=cv2.INTER_AREA)     # (H_in, W_in, 3) box mean
     else:
         image = c["image"]
     depth_q = (np.round(c["depth"].astype(np.float64) * 256.0) / 256.0).astype(np.float32)   # the PNG's 1/256 m

@@ -256,40 +256,62 @@ def sensor_rects(prims, viewpoint, rows: int = SENSOR_ROWS, cols: int = SENSOR_C
                  keep: np.ndarray | None = None) -> list[list[tuple[int, int, int, int]]]:
     """``render.lidar_rects`` for the virtual sensor: per primitive the (one or two, across the
     azimuth seam) [r0, r1, c0, c1] rectangles of rays that can hit it, from its axis-aligned
-    bounds (conservative); an empty list where ``keep`` (P,) is False or it is out of range."""
-    lo, hi = prims.aabb()
-    vx, vy, vz = (float(v) for v in viewpoint)
+    bounds (conservative); an empty list where ``keep`` (P,) is False or it is out of range.
+
+    All primitives at once in float64 numpy (a drive casts this once per pose); the same
+    formulas as the per-primitive loop of ``tests/test_synthetic.py``'s reference (there in
+    Python floats with ``math``), with which it is compared on random and street scenes."""
+    lo, hi = prims.aabb()                                                           # (P, 3) each
+    v = np.asarray(viewpoint, np.float64)
+    P = len(lo)
+    keep = np.ones(P, bool) if keep is None else np.asarray(keep, bool)
+    x0, y0, z0 = (lo - v).T                                                         # (P,) each
+    x1, y1, z1 = (hi - v).T
     t0 = float(SENSOR_TAN[0])
     step = float((SENSOR_TAN[0] - SENSOR_TAN[1]) / (rows - 1))
-    keep = [True] * len(prims) if keep is None else np.asarray(keep, bool).tolist()
-    out = []
-    for (lx, ly, lz), (hx, hy, hz), k in zip(lo.tolist(), hi.tolist(), keep):     # python floats: scalar maths
-        if not k:
-            out.append([])
+    rmin = np.hypot(np.maximum(np.maximum(x0, 0.0), -x1), np.maximum(np.maximum(y0, 0.0), -y1))
+    rmax = np.maximum(np.maximum(np.hypot(x0, y0), np.hypot(x0, y1)), np.maximum(np.hypot(x1, y0), np.hypot(x1, y1)))
+    above = rmin < 1e-6                                  # the viewpoint is above or below it: all azimuths
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tan_hi = np.where(above, np.where(z1 > 0, np.inf, z1 / rmax), z1 / np.where(z1 > 0, rmin, rmax))
+        tan_lo = np.where(above, np.where(z0 < 0, -np.inf, z0 / rmax), z0 / np.where(z0 < 0, rmin, rmax))
+        r0 = np.where(np.isfinite(tan_hi), np.clip(np.floor((t0 - tan_hi) / step), 0, rows), 0)
+        r1 = np.where(np.isfinite(tan_lo), np.clip(np.ceil((t0 - tan_lo) / step) + 1, 0, rows), rows)
+    live = keep & (rmin <= SENSOR_RANGE) & (r1 > r0)
+    spans = column_spans_many(x0, x1, y0, y1, cols)                                  # (P, 2) c0, c1
+    out: list[list[tuple[int, int, int, int]]] = [[] for _ in range(P)]
+    c0s, c1s = spans[:, 0].tolist(), spans[:, 1].tolist()
+    r0s, r1s, ab = r0.astype(np.int64).tolist(), r1.astype(np.int64).tolist(), above.tolist()
+    for n in np.flatnonzero(live).tolist():
+        a, b = r0s[n], r1s[n]
+        if ab[n]:
+            out[n] = [(a, b, 0, cols)]
             continue
-        x0, y0, z0 = lx - vx, ly - vy, lz - vz
-        x1, y1, z1 = hx - vx, hy - vy, hz - vz
-        rmin = math.hypot(max(x0, 0.0, -x1), max(y0, 0.0, -y1))
-        rmax = max(math.hypot(x, y) for x in (x0, x1) for y in (y0, y1))
-        if rmin > SENSOR_RANGE:
-            out.append([])
-            continue
-        if rmin < 1e-6:                               # the viewpoint is above or below it: all azimuths
-            tan_hi = math.inf if z1 > 0 else z1 / rmax
-            tan_lo = -math.inf if z0 < 0 else z0 / rmax
+        c0, c1 = c0s[n], c1s[n]
+        if c1 - c0 >= cols:
+            out[n] = [(a, b, 0, cols)]
+        elif c0 < 0:
+            out[n] = [(a, b, 0, c1), (a, b, c0 + cols, cols)]
+        elif c1 > cols:
+            out[n] = [(a, b, c0, cols), (a, b, 0, c1 - cols)]
         else:
-            tan_hi = z1 / (rmin if z1 > 0 else rmax)
-            tan_lo = z0 / (rmin if z0 < 0 else rmax)
-        r0 = min(max(math.floor((t0 - tan_hi) / step), 0), rows) if math.isfinite(tan_hi) else 0
-        r1 = min(max(math.ceil((t0 - tan_lo) / step) + 1, 0), rows) if math.isfinite(tan_lo) else rows
-        if r1 <= r0:
-            out.append([])
-            continue
-        if rmin < 1e-6:
-            out.append([(r0, r1, 0, cols)])
-            continue
-        out.append(column_spans(x0, x1, y0, y1, r0, r1, cols))
+            out[n] = [(a, b, c0, c1)]
     return out
+
+
+def column_spans_many(x0, x1, y0, y1, n_cols: int) -> np.ndarray:
+    """``render.column_spans`` for many xy rectangles at once (arrays (P,)): int64 (P, 2) the
+    unwrapped c0, c1 (c0 < 0 or c1 > n_cols where a rectangle straddles the seam; meaningless
+    for a rectangle that holds the sensor)."""
+    col_w = 2 * math.pi / n_cols
+    with np.errstate(invalid="ignore"):
+        az = np.stack([np.arctan2(y0, x0), np.arctan2(y1, x0), np.arctan2(y0, x1), np.arctan2(y1, x1)])   # (4, P)
+        azc = np.arctan2((y0 + y1) / 2, (x0 + x1) / 2)                               # (P,)
+        rel = np.mod(az - azc + math.pi, 2 * math.pi) - math.pi                      # (4, P), Python's % sign rule
+        a0, a1 = azc + rel.min(axis=0), azc + rel.max(axis=0)
+        c0 = np.floor((a0 + math.pi) / col_w - 0.5)
+        c1 = np.ceil((a1 + math.pi) / col_w - 0.5) + 1
+    return np.stack([np.nan_to_num(c0), np.nan_to_num(c1)], axis=1).astype(np.int64)
 
 
 def reaches_volume(prims, dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORIGIN) -> np.ndarray:
