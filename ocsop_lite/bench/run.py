@@ -356,7 +356,8 @@ def synthetic_frame(sequence: str = "08", seed: int = 0, preset: str = "lite") -
     """One synthetic frame, made twice: at full resolution by ``generate_frame`` (scene, render,
     voxels, masks, boxes: what ``make-data`` writes) and as the lite training item of the
     stream (``stream.render_item``: the network input's image, the output grid's target).
-    Each: a warm-up frame, then the median of frames 1 and 2.  Returns {"full": ms, "lite": ms,
+    Each: a warm-up frame, then the median of frames 1-5 (a frame's cost varies with its
+    scene by about a third, so two frames were not enough).  Returns {"full": ms, "lite": ms,
     "full_parts": {...}, "lite_parts": {...}} (the generators' own per-part timings, ms)."""
     from ..data.synthetic import camera_for_sequence, generate_frame
     from ..data.synthetic.stream import render_item
@@ -364,7 +365,7 @@ def synthetic_frame(sequence: str = "08", seed: int = 0, preset: str = "lite") -
     def timed(make):
         make(0)                                               # warm (imports, caches)
         runs = []
-        for index in (1, 2):
+        for index in range(1, 6):
             t0 = time.perf_counter()
             frame = make(index)
             runs.append(((time.perf_counter() - t0) * 1e3, frame.get("timings", {})))

@@ -348,6 +348,7 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
     cur = np.full(len(t), -1, np.int64)                                           # winning pair (-1: ground / none)
     seen = [None] * len(rays) if masks else None
     small = []
+    won = []                                           # big pairs that took a ray: (pair, t of its rays)
     for i, n in enumerate(pair_prim):
         if len(rays[i]) <= big:
             small.append(i)
@@ -364,10 +365,28 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         t[w] = tt[win]
         pid[w] = n
         cur[w] = i
-        if nrm is not None:
-            nrm[w] = _world_normals(local_normals(kind, O32[n], local[i], tt, win), A[n])
+        won.append((i, tt))
+    small_won = np.zeros(len(t), bool) if (nrm is not None and won and small) else None
+    _small_pairs(t, pid, nrm, prims, A, O32, rays, local, pair_prim, small, cur, seen, small_won)
+    # normals of the big pairs' final winners only (a ray a later pair takes needs none): the
+    # same rows local_normals and _world_normals give for all of a pair's winners
+    for i, tt in won if nrm is not None else ():
+        n = pair_prim[i]
+        fin = cur[rays[i]] == i
+        if small_won is not None:
+            fin &= ~small_won[rays[i]]
+        if fin.any():
+            nrm[rays[i][fin]] = _world_normals(local_normals(int(prims.kind[n]), O32[n], local[i], tt, fin), A[n])
+    return seen
+
+
+def _small_pairs(t, pid, nrm, prims, A, O32, rays, local, pair_prim, small, cur, seen, small_won):
+    """``_nearest_hits``' small pairs (``small``: their indices), batched per shape kind, merged into
+    t, pid, nrm after the big pairs (``cur``: the big pair that holds each ray, -1: none);
+    ``small_won`` (n,) bool (or None) marks the rays they take."""
+    masks = seen is not None
     if not small:
-        return seen
+        return
     small = np.asarray(small, np.int64)
     hits = _hits_of_pairs(prims, O32, [rays[i] for i in small], [local[i] for i in small], pair_prim[small])
     tmin = np.full(len(t), np.inf, np.float32)
@@ -388,6 +407,8 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         rw, pw = ray[w], pair_prim[small[pair[w]]]
         t[rw] = tt[w]
         pid[rw] = pw
+        if small_won is not None:
+            small_won[rw] = True
         if nrm is None or not len(w):
             continue
         nl = local_normals(kind, Ok, Dk, tt, w)                                   # (len(w), 3)
@@ -395,7 +416,6 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
         bounds = np.flatnonzero(np.diff(pw[order])) + 1
         for g in np.split(order, bounds):                                         # one primitive's winners
             nrm[rw[g]] = _world_normals(nl[g], A[pw[g[0]]])
-    return seen
 
 
 def _world_normals(nl: np.ndarray, A: np.ndarray) -> np.ndarray:
