@@ -341,7 +341,8 @@ def _nearest_hits(t, pid, nrm, prims, A, O32, rays, local, pair_prim, *, masks: 
     already in ``t``, the ground, over an equal hit), computed as: the pairs of more than
     BIG_PAIR rays in turn, the many small ones (culled screen rectangles, LiDAR column spans)
     batched per shape kind (``_hits_of_pairs``), then the lexicographic (t, pair) minimum of the
-    two.  World normal = A^T n, unit.  ``masks``: also return each pair's hit mask (its rays).
+    two.  World normal = A^T n, unit, computed for each ray's final winner only.  ``masks``: also
+    return each pair's hit mask (its rays).
     ``big``: the threshold (default BIG_PAIR; 0 tests every pair in turn)."""
     big = BIG_PAIR if big is None else big
     pair_prim = np.asarray(pair_prim, np.int64)

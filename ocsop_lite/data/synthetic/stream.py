@@ -21,16 +21,27 @@ How one item is made, and how it differs from the same scene written and read ba
   val set never shows the model a training scene.
 * Image: rendered directly at the network input (cfg.image.input_hw) of the top-left
   1220 x 370 crop, ``supersample`` x ``supersample`` rays a pixel (2 when the input is smaller
-  than the crop), box-averaged (cv2.INTER_AREA by an integer factor), on top of the
-  renderer's own edge supersampling.  The render projection is ``S @ P2`` with
+  than the crop), without the renderer's own edge rays (``render.shade(supersample=False)``),
+  prefiltered by a Gaussian of ``PREFILTER_SIGMA`` = 0.6 render pixels, then box-averaged
+  (cv2.INTER_AREA by an integer factor).  The render projection is ``S @ P2`` with
   S = [[q/sx, 0, q/(2 sx) - 1/2], [0, q/sy, q/(2 sy) - 1/2], [0, 0, 1]] (``render_projection``),
   sx = 1220 / W_in, sy = 370 / H_in, q = supersample: render pixel (i, j) looks through the
   crop's continuous pixel ((i + 1/2) sx / q - 1/2, (j + 1/2) sy / q - 1/2), where cv2's area
-  resize puts the centre of the samples it averages (tested).  The on-disk path averages
-  sx * sy (16 at lite) full-resolution pixels, we average q^2 = 4: a little more sensor noise
-  and aliasing survive (three frames: high-frequency content, the std of image - 3x3 mean,
-  19-22 grey levels vs 15-19 on disk; mean |difference| 4.2-5.6 grey levels, 1.2-1.5 after a
-  5x5 blur; q = 1: 9-13 and HF 27, q = 3: 2.6-3.2 at 2.25x q = 2's rays).
+  resize puts the centre of the samples it averages (tested); the Gaussian is symmetric and
+  moves nothing.  The on-disk path averages sx * sy (16 at lite) full-resolution pixels, each
+  with the renderer's edge rays (five rays a boundary pixel); we average q^2 = 4 rays.  Twelve
+  frames (stream seed 0, frames 0-11) against the same scene rendered at full resolution,
+  cropped and area-resized as the dataset does, in grey levels: mean |difference| 3.9-5.7
+  (mean 4.89), 1.7-2.8 after a 5x5 box blur; high-frequency content (the std of image - its
+  3x3 mean) 11.9-22.1 against 12.5-23.1 on disk.  With the edge rays as well
+  (``cfg.train.stream_edge_rays``; the images the shipped checkpoints and figures were trained
+  on, byte for byte): 4.0-5.9 (4.82), 1.2-2.2, HF 14.3-27.0, at twice the camera's time
+  (0.37 s against 0.20 s a frame, one core, medians of the twelve).  Without the prefilter: mean
+  6.10, HF 22.5 (mean).  We chose the prefilter, because it gives the edge rays' mean difference
+  to the disk frame at no cost and the disk frame's high frequencies; the edge rays keep the
+  smaller blurred difference (1.6 against 2.3 in the mean).  q = 1 (with edge rays): 8.7-12.8;
+  q = 3 without edge rays: 3.2-4.6 and 1.1-2.0 after the blur, at 0.9x the camera time of
+  q = 2 with edge rays, 2x that of the default.
 * Depth: the render's z (frame of Tr), quantised to 1/256 m as the depth PNG is, then the
   dataset's own min-pooling (``dataset.min_pool_depth``) of the q x q samples of a pixel.
 * Target: ``voxel_labels`` at 0.2 m (the labels make-data writes), SemanticKITTI's
@@ -57,11 +68,12 @@ How one item is made, and how it differs from the same scene written and read ba
 
 We chose: one item per frame, no augmentation (the world itself is the randomness); the
 val split stays on disk (written by ``make-data``), only training streams.  Cost (CPU seconds
-per lite item, 128 x 128 x 16 grid, quiet 2-core machine, one thread, medians of 8-12 frames):
-0.74-0.84 a frame, of which the camera (``render_camera``: casting, shadows, shading) 0.39-0.42
-(its edge supersampling alone about 0.2) and the drive's visibility 0.23 (0.31 before ``cast``
-batched its small pairs); a lite stage-3 step takes 0.45-0.51 on the same machine, so a frame
-costs 1.6-1.9 steps.  So ``training.batches`` generates in DataLoader workers
+per lite item, 128 x 128 x 16 grid, quiet 2-core AMD EPYC, one thread, medians of 12 frames,
+seven alternating pairs of processes): 0.60 a frame (0.53-0.77) against 0.79 (0.77-1.02) for the
+code before round 14 (edge rays, the slower casts), of which the camera (``render_camera``:
+casting, shadows, shading) about 0.19-0.25 and the drive's visibility 0.18-0.24; ``bench``
+(frames 1-5) 0.47-0.51 against a lite stage-3 step of 0.48-0.51 on the same machine: one frame
+costs 0.94-1.16 steps over five runs (1.57 before).  So ``training.batches`` generates in DataLoader workers
 (cfg.train.num_workers), each on one thread, numpy's BLAS included (``threads.worker_init``:
 left at one thread per CPU it reached into the training process's core; OpenCV keeps the
 training process's count, 1 for lite), and ``reuse`` trades fresh scenes for speed where a
