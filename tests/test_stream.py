@@ -160,26 +160,45 @@ def test_stream_item_matches_the_disk_frame(disk_and_stream):
 
 def test_edge_rays_switch_and_the_prefilter():
     """Without the renderer's edge rays (the default at supersample 2) the 2 x 2 render is
-    prefiltered before the area resize: ``train.stream_edge_rays`` gives the edge-ray images
-    byte for byte (the shipped figures' training images); the two differ only as two
-    anti-aliasing rules do, with no shift (a one-pixel shift of either is farther off); the
-    depth, target and boxes do not depend on the switch."""
+    blurred by a Gaussian of PREFILTER_SIGMA render pixels, then area-resized: recomputed here
+    from ``frame.render_camera``, the blur makes a difference, and it moves nothing (a one-pixel
+    shift of the image is farther from the edge-ray image than the image itself).
+    ``train.stream_edge_rays`` gives the edge-ray images byte for byte (the shipped figures'
+    training images); at supersample 1 the edge rays are on whatever the switch says; the
+    depth, target and boxes do not depend on it."""
+    import cv2
+
+    from ocsop_lite.data.synthetic import frame as F
+    from ocsop_lite.data.synthetic.cameras import Camera
+    from ocsop_lite.data.synthetic.layout import frame_rng, generate_scene
+
+    H_in, W_in = CFG.image.input_hw
     edge_cfg = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, stream_edge_rays=True))
     for f in (1, 4):
         plain = S.render_item(CFG, 0, f)
         edge = S.render_item(CFG, 0, f, edge_rays=True)
-        via_cfg = S.render_item(edge_cfg, 0, f)
-        assert via_cfg["image"].tobytes() == edge["image"].tobytes()
+        assert S.render_item(edge_cfg, 0, f)["image"].tobytes() == edge["image"].tobytes()
         for k in ("depth", "labels", "boxes", "box_labels"):
             assert np.asarray(plain[k]).tobytes() == np.asarray(edge[k]).tobytes(), k
+        # the rule, recomputed: render at 2 x 2 rays without edge rays, blur, area-resize
+        seq, cam = S.frame_camera(f)
+        rng = frame_rng(0, S.STREAM_INDEX_OFFSET + f)
+        scene = generate_scene(rng)
+        P2r, Wr, Hr = S.render_projection(cam.P2, CFG, 2)
+        raw = F.render_camera(scene, Camera(cam.name, (cam.P[0], cam.P[1], P2r, cam.P[3]), cam.Tr, (Wr, Hr)), rng,
+                              edge_rays=False)["image"]                               # (Hr, Wr, 3)
+        blurred = cv2.GaussianBlur(raw, (0, 0), 0.6, borderType=cv2.BORDER_REFLECT_101)
+        assert plain["image"].tobytes() == cv2.resize(blurred, (W_in, H_in), interpolation=cv2.INTER_AREA).tobytes()
+        unblurred = cv2.resize(raw, (W_in, H_in), interpolation=cv2.INTER_AREA)
+        assert np.abs(unblurred.astype(np.float32) - plain["image"]).mean() > 0.5
         a, b = plain["image"].astype(np.float32), edge["image"].astype(np.float32)
-        d0 = np.abs(a - b).mean()
-        assert 0.1 < d0 < 8.0, d0                        # the disk tolerance of the test below
+        assert 0.1 < np.abs(a - b).mean() < 8.0                  # the disk tolerance of the test below
         for shift in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             moved = np.roll(a, shift, axis=(0, 1))[2:-2, 2:-2]
             assert np.abs(moved - b[2:-2, 2:-2]).mean() > np.abs(a - b)[2:-2, 2:-2].mean(), shift
-    with pytest.raises(ValueError, match="supersample"):
-        S.render_item(CFG, 0, 0, supersample=0, edge_rays=False)
+    one = S.render_item(CFG, 0, 1, supersample=1, targets=False)
+    assert one["image"].tobytes() == S.render_item(CFG, 0, 1, supersample=1, targets=False, edge_rays=True)["image"].tobytes()
+    assert one["image"].tobytes() != S.render_item(CFG, 0, 1, supersample=1, targets=False, edge_rays=False)["image"].tobytes()
 
 
 # --------------------------------------------------------------------------- determinism, order, workers

@@ -968,7 +968,7 @@ def test_sensor_rects_equal_the_per_primitive_loop():
             keep = rng.random(len(prims)) < 0.8 if trial % 2 else None
             assert V.sensor_rects(prims, vp, rows, cols, keep=keep) == _sensor_rects_reference(prims, vp, rows, cols, keep)
             cases += 1
-    seams = above = 0
+    seams = full_width = 0
     for index in range(3):
         scene = LA.generate_scene(LA.frame_rng(2, index))
         keep = V.reaches_volume(scene.lidar_prims)
@@ -976,8 +976,8 @@ def test_sensor_rects_equal_the_per_primitive_loop():
             got = V.sensor_rects(scene.lidar_prims, vp, keep=keep)
             assert got == _sensor_rects_reference(scene.lidar_prims, vp, V.SENSOR_ROWS, V.SENSOR_COLS, keep)
             seams += sum(len(r) == 2 for r in got)
-            above += sum(len(r) == 1 and r[0][2:] == (0, V.SENSOR_COLS) for r in got)
-    assert cases == 240 and seams > 0 and above > 0
+            full_width += sum(len(r) == 1 and r[0][2:] == (0, V.SENSOR_COLS) for r in got)
+    assert cases == 240 and seams > 0 and full_width > 0
 
 
 def test_never_observed_matches_reference():

@@ -21,8 +21,8 @@ How one item is made, and how it differs from the same scene written and read ba
   val set never shows the model a training scene.
 * Image: rendered directly at the network input (cfg.image.input_hw) of the top-left
   1220 x 370 crop, ``supersample`` x ``supersample`` rays a pixel (2 when the input is smaller
-  than the crop), without the renderer's own edge rays (``render.shade(supersample=False)``),
-  prefiltered by a Gaussian of ``PREFILTER_SIGMA`` = 0.6 render pixels, then box-averaged
+  than the crop), without the renderer's own edge rays at q > 1 (``render.shade(supersample=False)``;
+  at q = 1 the render is the on-disk one, edge rays included), prefiltered by a Gaussian of ``PREFILTER_SIGMA`` = 0.6 render pixels, then box-averaged
   (cv2.INTER_AREA by an integer factor).  The render projection is ``S @ P2`` with
   S = [[q/sx, 0, q/(2 sx) - 1/2], [0, q/sy, q/(2 sy) - 1/2], [0, 0, 1]] (``render_projection``),
   sx = 1220 / W_in, sy = 370 / H_in, q = supersample: render pixel (i, j) looks through the
@@ -71,9 +71,9 @@ val split stays on disk (written by ``make-data``), only training streams.  Cost
 per lite item, 128 x 128 x 16 grid, quiet 2-core AMD EPYC, one thread, medians of 12 frames,
 seven alternating pairs of processes): 0.60 a frame (0.53-0.77) against 0.79 (0.77-1.02) for the
 code before round 14 (edge rays, the slower casts), of which the camera (``render_camera``:
-casting, shadows, shading) about 0.19-0.25 and the drive's visibility 0.18-0.24; ``bench``
-(frames 1-5) 0.47-0.51 against a lite stage-3 step of 0.48-0.51 on the same machine: one frame
-costs 0.94-1.16 steps over five runs (1.57 before).  So ``training.batches`` generates in DataLoader workers
+casting, shadows, shading) about 0.19-0.25 and the drive's visibility 0.18-0.24 of those runs;
+``bench``: a lite frame of 0.47-0.59 against a stage-3 step of 0.48-0.51 on the same machine in
+five runs, 0.94-1.16 steps (1.57 before; docs/benchmarks.md lists the runs).  So ``training.batches`` generates in DataLoader workers
 (cfg.train.num_workers), each on one thread, numpy's BLAS included (``threads.worker_init``:
 left at one thread per CPU it reached into the training process's core; OpenCV keeps the
 training process's count, 1 for lite), and ``reuse`` trades fresh scenes for speed where a
@@ -200,7 +200,7 @@ def render_item(cfg: Config, seed: int, frame: int, *, supersample: int | None =
     RNG index), frame; timings (s).  The module docstring says how each differs from the
     on-disk frame.  ``supersample`` (None: ``default_supersample``) rays per pixel and axis;
     ``sensor`` (rows, cols) of the drive's line-of-sight sensor (None: the on-disk one);
-    ``edge_rays`` the renderer's own edge rays (None: at ``supersample`` 1, else
+    ``edge_rays`` the renderer's own edge rays (None: on at ``supersample`` 1, else
     ``cfg.train.stream_edge_rays``; without them a supersampled render is prefiltered,
     ``PREFILTER_SIGMA``; see the module docstring)."""
     seed = _check_int("seed", seed, 0)

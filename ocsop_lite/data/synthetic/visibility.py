@@ -39,7 +39,7 @@ import math
 import numpy as np
 
 from ...config import FULL_DIMS, FULL_VOXEL_SIZE, VOXEL_ORIGIN
-from .render import LIDAR_EL, LIDAR_EL_STEP, column_spans
+from .render import LIDAR_EL, LIDAR_EL_STEP
 from .shapes import GROUND_Z, OTHER_GROUND, PARKING, ROAD, SIDEWALK, TERRAIN
 
 GROUND_CLASSES = (ROAD, PARKING, SIDEWALK, OTHER_GROUND, TERRAIN)
@@ -260,7 +260,8 @@ def sensor_rects(prims, viewpoint, rows: int = SENSOR_ROWS, cols: int = SENSOR_C
 
     All primitives at once in float64 numpy (a drive casts this once per pose); the same
     formulas as the per-primitive loop of ``tests/test_synthetic.py``'s reference (there in
-    Python floats with ``math``), with which it is compared on random and street scenes."""
+    Python floats with ``math``), with which it is compared on random and street scenes: equal up
+    to the rounding of numpy's ``hypot`` / ``arctan2`` against ``math``'s (conservative either way)."""
     lo, hi = prims.aabb()                                                           # (P, 3) each
     v = np.asarray(viewpoint, np.float64)
     P = len(lo)
