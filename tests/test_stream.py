@@ -181,7 +181,7 @@ def test_edge_rays_switch_and_the_prefilter():
         for k in ("depth", "labels", "boxes", "box_labels"):
             assert np.asarray(plain[k]).tobytes() == np.asarray(edge[k]).tobytes(), k
         # the rule, recomputed: render at 2 x 2 rays without edge rays, blur, area-resize
-        seq, cam = S.frame_camera(f)
+        _, cam = S.frame_camera(f)
         rng = frame_rng(0, S.STREAM_INDEX_OFFSET + f)
         scene = generate_scene(rng)
         P2r, Wr, Hr = S.render_projection(cam.P2, CFG, 2)

@@ -154,6 +154,12 @@ def column_spans(x0, x1, y0, y1, r0, r1, n_cols: int) -> list[tuple[int, int, in
     a0, a1 = azc + min(rel), azc + max(rel)
     c0 = math.floor((a0 + math.pi) / col_w - 0.5)
     c1 = math.ceil((a1 + math.pi) / col_w - 0.5) + 1
+    return wrap_span(r0, r1, c0, c1, n_cols)
+
+
+def wrap_span(r0: int, r1: int, c0: int, c1: int, n_cols: int) -> list[tuple[int, int, int, int]]:
+    """The unwrapped panoramic columns c0..c1 (c0 < 0 or c1 > n_cols across the seam) of rows
+    r0..r1 as one (r0, r1, c0, c1) rectangle, two across the seam, or every column."""
     if c1 - c0 >= n_cols:
         return [(r0, r1, 0, n_cols)]
     if c0 < 0:
@@ -161,6 +167,21 @@ def column_spans(x0, x1, y0, y1, r0, r1, n_cols: int) -> list[tuple[int, int, in
     if c1 > n_cols:
         return [(r0, r1, c0, n_cols), (r0, r1, 0, c1 - n_cols)]
     return [(r0, r1, c0, c1)]
+
+
+def column_spans_many(x0, x1, y0, y1, n_cols: int) -> np.ndarray:
+    """``column_spans`` for many xy rectangles at once (arrays (P,), numpy's ``arctan2`` for
+    ``math``'s): int64 (P, 2) the unwrapped c0, c1 (``wrap_span`` makes the rectangles;
+    meaningless for a rectangle that holds the sensor)."""
+    col_w = 2 * math.pi / n_cols
+    with np.errstate(invalid="ignore"):
+        az = np.stack([np.arctan2(y0, x0), np.arctan2(y1, x0), np.arctan2(y0, x1), np.arctan2(y1, x1)])   # (4, P)
+        azc = np.arctan2((y0 + y1) / 2, (x0 + x1) / 2)                               # (P,)
+        rel = np.mod(az - azc + math.pi, 2 * math.pi) - math.pi                      # (4, P), Python's % sign rule
+        a0, a1 = azc + rel.min(axis=0), azc + rel.max(axis=0)
+        c0 = np.floor((a0 + math.pi) / col_w - 0.5)
+        c1 = np.ceil((a1 + math.pi) / col_w - 0.5) + 1
+    return np.stack([np.nan_to_num(c0), np.nan_to_num(c1)], axis=1).astype(np.int64)
 
 
 def lidar_rects(prims, viewpoint, n_cols: int = LIDAR_COLS) -> list[list[tuple[int, int, int, int]]]:

@@ -21,9 +21,10 @@ How one item is made, and how it differs from the same scene written and read ba
   val set never shows the model a training scene.
 * Image: rendered directly at the network input (cfg.image.input_hw) of the top-left
   1220 x 370 crop, ``supersample`` x ``supersample`` rays a pixel (2 when the input is smaller
-  than the crop), without the renderer's own edge rays at q > 1 (``render.shade(supersample=False)``;
-  at q = 1 the render is the on-disk one, edge rays included), prefiltered by a Gaussian of ``PREFILTER_SIGMA`` = 0.6 render pixels, then box-averaged
-  (cv2.INTER_AREA by an integer factor).  The render projection is ``S @ P2`` with
+  than the crop), without the renderer's own edge rays at q > 1
+  (``render.shade(supersample=False)``; at q = 1 the render is the on-disk one, edge rays
+  included), prefiltered by a Gaussian of ``PREFILTER_SIGMA`` = 0.6 render pixels, then
+  box-averaged (cv2.INTER_AREA by an integer factor).  The render projection is ``S @ P2`` with
   S = [[q/sx, 0, q/(2 sx) - 1/2], [0, q/sy, q/(2 sy) - 1/2], [0, 0, 1]] (``render_projection``),
   sx = 1220 / W_in, sy = 370 / H_in, q = supersample: render pixel (i, j) looks through the
   crop's continuous pixel ((i + 1/2) sx / q - 1/2, (j + 1/2) sy / q - 1/2), where cv2's area
@@ -73,7 +74,8 @@ seven alternating pairs of processes): 0.60 a frame (0.53-0.77) against 0.79 (0.
 code before round 14 (edge rays, the slower casts), of which the camera (``render_camera``:
 casting, shadows, shading) about 0.19-0.25 and the drive's visibility 0.18-0.24 of those runs;
 ``bench``: a lite frame of 0.47-0.59 against a stage-3 step of 0.48-0.51 on the same machine in
-five runs, 0.94-1.16 steps (1.57 before; docs/benchmarks.md lists the runs).  So ``training.batches`` generates in DataLoader workers
+five runs, 0.94-1.16 steps (1.57 before; docs/benchmarks.md lists the runs).  So
+``training.batches`` generates in DataLoader workers
 (cfg.train.num_workers), each on one thread, numpy's BLAS included (``threads.worker_init``:
 left at one thread per CPU it reached into the training process's core; OpenCV keeps the
 training process's count, 1 for lite), and ``reuse`` trades fresh scenes for speed where a

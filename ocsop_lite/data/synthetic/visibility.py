@@ -39,7 +39,7 @@ import math
 import numpy as np
 
 from ...config import FULL_DIMS, FULL_VOXEL_SIZE, VOXEL_ORIGIN
-from .render import LIDAR_EL, LIDAR_EL_STEP
+from .render import LIDAR_EL, LIDAR_EL_STEP, column_spans_many, wrap_span
 from .shapes import GROUND_Z, OTHER_GROUND, PARKING, ROAD, SIDEWALK, TERRAIN
 
 GROUND_CLASSES = (ROAD, PARKING, SIDEWALK, OTHER_GROUND, TERRAIN)
@@ -284,35 +284,8 @@ def sensor_rects(prims, viewpoint, rows: int = SENSOR_ROWS, cols: int = SENSOR_C
     c0s, c1s = spans[:, 0].tolist(), spans[:, 1].tolist()
     r0s, r1s, ab = r0.astype(np.int64).tolist(), r1.astype(np.int64).tolist(), above.tolist()
     for n in np.flatnonzero(live).tolist():
-        a, b = r0s[n], r1s[n]
-        if ab[n]:
-            out[n] = [(a, b, 0, cols)]
-            continue
-        c0, c1 = c0s[n], c1s[n]
-        if c1 - c0 >= cols:
-            out[n] = [(a, b, 0, cols)]
-        elif c0 < 0:
-            out[n] = [(a, b, 0, c1), (a, b, c0 + cols, cols)]
-        elif c1 > cols:
-            out[n] = [(a, b, c0, cols), (a, b, 0, c1 - cols)]
-        else:
-            out[n] = [(a, b, c0, c1)]
+        out[n] = [(r0s[n], r1s[n], 0, cols)] if ab[n] else wrap_span(r0s[n], r1s[n], c0s[n], c1s[n], cols)
     return out
-
-
-def column_spans_many(x0, x1, y0, y1, n_cols: int) -> np.ndarray:
-    """``render.column_spans`` for many xy rectangles at once (arrays (P,)): int64 (P, 2) the
-    unwrapped c0, c1 (c0 < 0 or c1 > n_cols where a rectangle straddles the seam; meaningless
-    for a rectangle that holds the sensor)."""
-    col_w = 2 * math.pi / n_cols
-    with np.errstate(invalid="ignore"):
-        az = np.stack([np.arctan2(y0, x0), np.arctan2(y1, x0), np.arctan2(y0, x1), np.arctan2(y1, x1)])   # (4, P)
-        azc = np.arctan2((y0 + y1) / 2, (x0 + x1) / 2)                               # (P,)
-        rel = np.mod(az - azc + math.pi, 2 * math.pi) - math.pi                      # (4, P), Python's % sign rule
-        a0, a1 = azc + rel.min(axis=0), azc + rel.max(axis=0)
-        c0 = np.floor((a0 + math.pi) / col_w - 0.5)
-        c1 = np.ceil((a1 + math.pi) / col_w - 0.5) + 1
-    return np.stack([np.nan_to_num(c0), np.nan_to_num(c1)], axis=1).astype(np.int64)
 
 
 def reaches_volume(prims, dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORIGIN) -> np.ndarray:
