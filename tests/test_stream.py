@@ -47,6 +47,19 @@ def test_fast_downsample_equals_monoscene_rule():
     vol[0:4, 0:4, 0:4] = np.repeat([9, 13], 32).reshape(4, 4, 4)     # a 32 / 32 tie: the smaller id
     for f in (1, 2, 4):
         np.testing.assert_array_equal(S.fast_downsample_labels(vol, f), geometry.downsample_labels(vol, f))
+    ids = np.r_[np.arange(20), 255].astype(np.uint8)
+    for case in range(120):                    # random shapes, value mixes and memory orders
+        f = int(rng.choice([2, 4]))
+        shape = tuple(int(n) * f for n in rng.integers(1, 5, 3))
+        v = rng.choice(rng.choice(ids, size=rng.integers(1, 5)), size=shape).astype(np.uint8)
+        if case % 3 == 1:
+            v = np.asfortranarray(v)
+        elif case % 3 == 2:
+            v = np.repeat(v, 2, axis=0)[::2]                                     # a non-contiguous view
+            assert not v.flags.c_contiguous
+        got = S.fast_downsample_labels(v, f)
+        assert got.dtype == np.uint8
+        np.testing.assert_array_equal(got, geometry.downsample_labels(v, f))
     assert S.fast_downsample_labels(vol, 4)[0, 0, 0] == 9
     with pytest.raises(ValueError, match="learning ids"):
         S.fast_downsample_labels(np.full((4, 4, 4), 20, np.uint8), 4)
@@ -56,12 +69,18 @@ def test_fast_downsample_equals_monoscene_rule():
 
 def test_sparse_foliage_equals_dense():
     rng = np.random.default_rng(2)
-    for _ in range(3):
-        obs = rng.random((9, 7, 5)) < 0.1
-        fol = rng.random((9, 7, 5)) < 0.5
-        for steps in (0, 1, 3):
-            np.testing.assert_array_equal(S.penetrate_foliage_at(obs, np.flatnonzero(fol), steps),
-                                          V.penetrate_foliage(obs, fol, steps))
+    for case in range(60):                     # shapes down to one voxel thick: the border is the grid's edge
+        shape = (9, 7, 5) if case < 3 else tuple(int(n) for n in rng.integers(1, 9, 3))
+        obs = rng.random(shape) < (0.1 if case < 3 else rng.random())
+        fol = rng.random(shape) < (0.5 if case < 3 else rng.random())
+        for steps in (0, 1, 3, 6):
+            got = S.penetrate_foliage_at(obs, np.flatnonzero(fol), steps)
+            np.testing.assert_array_equal(got, V.penetrate_foliage(obs, fol, steps))
+            assert got.shape == shape and not np.shares_memory(got, obs)
+    obs = rng.random((6, 5, 4)) < 0.3
+    np.testing.assert_array_equal(S.penetrate_foliage_at(obs, np.zeros(0, np.int64), 3), obs)   # no foliage
+    np.testing.assert_array_equal(V.penetrate_foliage(obs, np.zeros_like(obs), 3), obs)
+    assert not V.never_observed(np.zeros((6, 5, 4), np.uint8)).any()       # an empty grid hides nothing
 
 
 def test_render_projection_is_cv2_area_geometry():

@@ -666,6 +666,24 @@ def test_points_to_flat_index_matches_a_per_point_loop():
     assert got.dtype == np.int64 and got.tolist() == ref and len(ref) > 100 and ref[0] == 0
 
 
+def test_ray_ends_index_equals_the_points_index():
+    """The per-axis ray-end index gives points_to_flat_index's indices of viewpoint + t dirs,
+    float32 directions and float32 ray parameters as observe_from_drive passes them (its finite
+    hits), ends on voxel faces and outside the grid included."""
+    rng = np.random.default_rng(10)
+    dims, size, origin = (20, 12, 6), 0.4, (1.0, -2.4, -1.2)
+    for case in range(20):
+        vp = rng.uniform((0.0, -3.0, -1.6), (9.5, 3.0, 1.6))
+        dirs = rng.normal(size=(3000, 3)).astype(np.float32)
+        t = rng.uniform(0, 12, 3000).astype(np.float32)
+        face = vp + t[10:20, None].astype(np.float64) * dirs[10:20]
+        t[10:20] = ((np.floor((face[:, 0] - origin[0]) / size) * size + origin[0] - vp[0]) / dirs[10:20, 0])
+        ok = np.isfinite(t)                                   # a ray parallel to a face: none here
+        want = V.points_to_flat_index(vp + t[ok][:, None].astype(np.float64) * dirs[ok], dims, size, origin)
+        got = V.ray_ends_to_flat_index(vp, t[ok], dirs[ok], dims, size, origin)
+        assert got.dtype == np.int64 and np.array_equal(got, want) and len(want) > 100
+
+
 def test_culled_cast_equals_brute_force():
     rng = np.random.default_rng(1)
     prims = _random_prims(rng, 25)

@@ -200,8 +200,7 @@ def observe_from_drive(scene: Scene, observed: np.ndarray, hopeless: np.ndarray,
         hit = np.isfinite(st)
         hr = np.where(hit, st, 2 * V.SENSOR_RANGE).astype(np.float32)              # horizontal distances
         obs2[columns] |= V.observed_by_sensor(hr, vp, dims, size, origin, columns=columns) & ~hop2[columns]
-        observed[V.points_to_flat_index(vp + st[hit][:, None].astype(np.float64) * sdirs[hit], dims, size,
-                                        origin)] = True
+        observed[V.ray_ends_to_flat_index(vp, st[hit], sdirs[hit], dims, size, origin)] = True
 
 
 def generate_frame(seed: int, index: int, camera: Camera) -> dict:

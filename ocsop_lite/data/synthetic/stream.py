@@ -127,9 +127,10 @@ def render_projection(P2: np.ndarray, cfg: Config, supersample: int) -> tuple[np
 
 
 def fast_downsample_labels(label: np.ndarray, factor: int, empty_threshold: float = 0.95) -> np.ndarray:
-    """``geometry.downsample_labels`` for learning ids (0..19 and 255), about 5x faster: blocks of
-    one value keep it (what the majority rule gives them), the mixed ones (about a quarter) are
-    counted on 21 bins instead of 256.  (X, Y, Z) uint8 -> (X/f, Y/f, Z/f) uint8; tested equal."""
+    """``geometry.downsample_labels`` for learning ids (0..19 and 255), about 10x faster: blocks of
+    one value keep it (what the majority rule gives them; found by a running min and max over
+    the block's s^3 strided sub-grids), the mixed ones (a tenth to a quarter) are counted on 21
+    bins instead of 256.  (X, Y, Z) uint8 -> (X/f, Y/f, Z/f) uint8; tested equal."""
     label = np.asarray(label)
     if factor == 1:
         return label.astype(np.uint8, copy=True)
@@ -137,46 +138,61 @@ def fast_downsample_labels(label: np.ndarray, factor: int, empty_threshold: floa
     s = int(factor)
     if X % s or Y % s or Z % s:
         raise ValueError(f"label volume {label.shape} is not divisible by {factor}")
-    lab = label.astype(np.uint8, copy=False)
-    bad = (lab > 19) & (lab != 255)
-    if bad.any():
+    lab = np.ascontiguousarray(label, dtype=np.uint8)
+    if np.count_nonzero(lab - np.uint8(20) < np.uint8(235)):                       # 20..254 (uint8 wraps)
+        bad = (lab > 19) & (lab != 255)
         raise ValueError(f"fast_downsample_labels: learning ids are 0..19 or 255, got {np.unique(lab[bad])[:5]}")
-    blocks = lab.reshape(X // s, s, Y // s, s, Z // s, s).transpose(0, 2, 4, 1, 3, 5).reshape(-1, s ** 3)  # (n, s^3)
-    lo, hi = blocks.min(axis=1), blocks.max(axis=1)
-    out = lo.copy()                                                                 # one-valued blocks: that value
-    mixed = np.flatnonzero(lo != hi)
-    compact = blocks[mixed]
-    compact = np.where(compact == 255, 20, compact).astype(np.intp)                 # (m, s^3) in 0..20
+    offsets = [(a, b, c) for a in range(s) for b in range(s) for c in range(s)]    # the s^3 voxels of a block
+    lo = lab[0::s, 0::s, 0::s].copy()                                              # (X/s, Y/s, Z/s)
+    hi = lo.copy()
+    for a, b, c in offsets[1:]:
+        sub = lab[a::s, b::s, c::s]                                                # (X/s, Y/s, Z/s) view
+        np.minimum(lo, sub, out=lo)
+        np.maximum(hi, sub, out=hi)
+    out = lo.reshape(-1)                                                           # one-valued blocks: that value
+    mixed = np.flatnonzero(lo != hi)                                               # (m,) flat block ids
+    bi, rem = np.divmod(mixed, (Y // s) * (Z // s))
+    bj, bk = np.divmod(rem, Z // s)
+    first = (bi * (s * Y) + bj * s) * Z + bk * s                                   # (m,) the block's first voxel
+    step = np.array([(a * Y + b) * Z + c for a, b, c in offsets], np.intp)         # (s^3,) its voxels from there
+    to_bin = np.arange(256, dtype=np.intp)
+    to_bin[255] = 20
+    compact = to_bin[lab.reshape(-1)[first[:, None] + step[None, :]]]              # (m, s^3) in 0..20
     compact += (np.arange(len(mixed), dtype=np.intp) * 21)[:, None]
     counts = np.bincount(compact.ravel(), minlength=len(mixed) * 21).reshape(-1, 21)   # (m, 21)
     n0, n255 = counts[:, 0], counts[:, 20]
     empty_like = (n0 + n255) > empty_threshold * s ** 3
     majority = np.argmax(counts[:, 1:20], axis=1) + 1                               # smallest id on ties
     out[mixed] = np.where(empty_like, np.where(n0 > n255, 0, 255), majority)
-    return out.reshape(X // s, Y // s, Z // s)
+    return lo
 
 
 def penetrate_foliage_at(observed: np.ndarray, foliage: np.ndarray, steps: int) -> np.ndarray:
     """``visibility.penetrate_foliage`` with the foliage given sparsely: ``observed`` (X, Y, Z)
     bool, ``foliage`` (n,) flat C-order indices of the foliage voxels; each step observes the
     foliage voxels with an observed 6-neighbour (synchronously, as the dense version; tested
-    equal).  Returns a new (X, Y, Z) array."""
+    equal).  Works on a copy with a one-voxel False border, so a neighbour is one index offset,
+    and visits only the foliage voxels still unobserved.  Returns a new (X, Y, Z) array."""
     X, Y, Z = observed.shape
-    obs = observed.reshape(-1).copy()
+    Yp, Zp = Y + 2, Z + 2
+    obs = np.zeros((X + 2, Yp, Zp), dtype=bool)                                    # (X+2, Y+2, Z+2)
+    obs[1:-1, 1:-1, 1:-1] = observed
+    flat = obs.reshape(-1)                                                          # a view
     foliage = np.asarray(foliage, np.int64)
     i, rem = np.divmod(foliage, Y * Z)
     j, k = np.divmod(rem, Z)
-    nbrs = [(k > 0, -1), (k < Z - 1, 1), (j > 0, -Z), (j < Y - 1, Z), (i > 0, -Y * Z), (i < X - 1, Y * Z)]
+    todo = ((i + 1) * Yp + (j + 1)) * Zp + (k + 1)                                  # (n,) padded flat indices
+    todo = todo[~flat[todo]]                                                        # foliage not yet observed
+    offsets = (1, -1, Zp, -Zp, Yp * Zp, -Yp * Zp)                                   # the six neighbours
     for _ in range(steps):
-        todo = ~obs[foliage]
-        if not todo.any():
+        if not len(todo):
             break
-        grow = np.zeros(len(foliage), dtype=bool)
-        for inside, off in nbrs:
-            m = todo & inside
-            grow[m] |= obs[foliage[m] + off]
-        obs[foliage[grow]] = True
-    return obs.reshape(X, Y, Z)
+        grow = flat[todo + offsets[0]]
+        for off in offsets[1:]:
+            grow |= flat[todo + off]
+        flat[todo[grow]] = True                                                     # after all six: synchronous
+        todo = todo[~grow]
+    return obs[1:-1, 1:-1, 1:-1].copy()
 
 
 def _check_int(name: str, v, lo: int) -> int:

@@ -175,6 +175,24 @@ def points_to_flat_index(points: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZ
     return (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
 
 
+def ray_ends_to_flat_index(viewpoint, t: np.ndarray, dirs: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZE,
+                           origin=VOXEL_ORIGIN) -> np.ndarray:
+    """``points_to_flat_index(viewpoint + t[:, None] * dirs)`` for ray ends: ``t`` (N,) float64,
+    ``dirs`` (N, 3), one axis at a time (no (N, 3) temporaries); the same float64 operations in
+    the same order, so the same indices (tested)."""
+    t = np.asarray(t, np.float64)
+    dirs = np.asarray(dirs)
+    ok = np.ones(len(t), dtype=bool)
+    cells = []
+    for ax in range(3):
+        f = (float(viewpoint[ax]) + t * dirs[:, ax].astype(np.float64) - float(origin[ax])) / size   # (N,)
+        np.floor(f, out=f)
+        ok &= (f >= 0) & (f < dims[ax])
+        cells.append(f)
+    x, y, z = (c[ok].astype(np.int64) for c in cells)
+    return (x * dims[1] + y) * dims[2] + z
+
+
 # --------------------------------------------------------------------------- visibility
 def observed_by_lidar(range_img: np.ndarray, viewpoint, dims=FULL_DIMS, size=FULL_VOXEL_SIZE,
                       origin=VOXEL_ORIGIN, tol: float | None = None, candidates: np.ndarray | None = None,
@@ -336,6 +354,8 @@ def never_observed(labels: np.ndarray) -> np.ndarray:
     their column (underground; the ground occludes them from every viewpoint) or occupied with
     all six neighbours occupied (inside a solid).  SemanticKITTI's rule gives both invalid."""
     X, Y, Z = labels.shape
+    if not labels.any():                                                               # nothing occludes
+        return np.zeros(labels.shape, dtype=bool)
     ground = np.isin(labels, GROUND_CLASSES)
     has = ground.any(axis=2)
     k0 = np.where(has, np.argmax(ground, axis=2), 0)                                  # (X, Y)
@@ -361,6 +381,8 @@ def penetrate_foliage(observed: np.ndarray, foliage: np.ndarray, steps: int) -> 
     bushes and crowns (its vegetation is volumetric, 39 % of the labelled voxels); a solid
     primitive would only show its shell.  We chose a 0.6 m penetration depth (3 voxels)."""
     obs = observed.copy()
+    if not foliage.any():
+        return obs
     for _ in range(steps):
         g = obs.copy()
         g[1:] |= obs[:-1]
