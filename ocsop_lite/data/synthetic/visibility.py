@@ -64,12 +64,22 @@ def _axes(dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORIGIN):
 
 def inside_unit(kind: int, q: np.ndarray, grow: np.ndarray) -> np.ndarray:
     """bool (...): local points q (..., 3) inside the unit shape grown by ``grow`` (3,) (local units)."""
-    g = 1.0 + np.asarray(grow)
+    q = np.asarray(q)
+    return inside_unit_xyz(kind, q[..., 0], q[..., 1], q[..., 2], grow)
+
+
+def inside_unit_xyz(kind: int, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, grow: np.ndarray) -> np.ndarray:
+    """``inside_unit`` with the local coordinates given one axis at a time (three arrays of one
+    shape): the same comparisons and the same sums, in the same order, without (..., 3) arrays."""
+    g = 1.0 + np.asarray(grow, np.float64)
     if kind == 0:
-        return (np.abs(q) <= g).all(axis=-1)
+        m = np.abs(qx) <= g[0]
+        m &= np.abs(qy) <= g[1]
+        m &= np.abs(qz) <= g[2]
+        return m
     if kind == 1:
-        return ((q[..., 0] / g[0]) ** 2 + (q[..., 1] / g[1]) ** 2 <= 1.0) & (np.abs(q[..., 2]) <= g[2])
-    return ((q / g) ** 2).sum(axis=-1) <= 1.0
+        return ((qx / g[0]) ** 2 + (qy / g[1]) ** 2 <= 1.0) & (np.abs(qz) <= g[2])
+    return (qx / g[0]) ** 2 + (qy / g[1]) ** 2 + (qz / g[2]) ** 2 <= 1.0
 
 
 def voxel_grow(prims, n: int, size=FULL_VOXEL_SIZE) -> np.ndarray:
@@ -155,10 +165,10 @@ def voxelise(prims, road, dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORI
         py = ys[i0[1]:i1[1]] - prims.centre[n, 1]
         pz = zs[i0[2]:i1[2]] - prims.centre[n, 2]
         An = A[n]
-        # q = A (p - c), separable: (x, 1, 1, 3) + (1, y, 1, 3) + (1, 1, z, 3)
-        q = (px[:, None, None, None] * An[:, 0] + py[None, :, None, None] * An[:, 1]
-             + pz[None, None, :, None] * An[:, 2])                                   # (x, y, z, 3)
-        m = inside_unit(int(prims.kind[n]), q, voxel_grow(prims, n, size))
+        # q = A (p - c), separable, one local axis at a time: (x, 1, 1) + (1, y, 1) + (1, 1, z)
+        px3, py3, pz3 = px[:, None, None], py[None, :, None], pz[None, None, :]
+        qx, qy, qz = (px3 * An[k, 0] + py3 * An[k, 1] + pz3 * An[k, 2] for k in range(3))   # (x, y, z) each
+        m = inside_unit_xyz(int(prims.kind[n]), qx, qy, qz, voxel_grow(prims, n, size))
         if m.any():
             sub = labels[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]]
             sub[m] = prims.cls[n]
