@@ -1054,3 +1054,27 @@ def test_camera_rays_follow_the_full_p2():
         np.testing.assert_allclose(h[:2] / h[2], (u, v), atol=1e-3)
         np.testing.assert_allclose((cam.Tr @ np.r_[p, 1.0])[2], z0 + s, atol=1e-4)
     assert np.linalg.norm(origin - np.linalg.inv(cam.Tr)[:3, 3]) > 0.05       # cam-2 is not at the Tr origin
+
+
+def _inside_unit_reference(kind, q, grow):
+    """inside_unit as it was before it took one axis at a time, kept verbatim as the reference."""
+    g = 1.0 + np.asarray(grow)
+    if kind == 0:
+        return (np.abs(q) <= g).all(axis=-1)
+    if kind == 1:
+        return ((q[..., 0] / g[0]) ** 2 + (q[..., 1] / g[1]) ** 2 <= 1.0) & (np.abs(q[..., 2]) <= g[2])
+    return ((q / g) ** 2).sum(axis=-1) <= 1.0
+
+
+def test_inside_unit_by_axis_equals_the_stacked_form():
+    rng = np.random.default_rng(12)
+    for case in range(300):
+        q = rng.normal(0, 0.8, tuple(int(n) for n in rng.integers(1, 9, 3)) + (3,))
+        g = rng.uniform(0, 0.5, 3)
+        on = rng.random(q.shape[:-1]) < 0.3                            # points on the grown boundary
+        q[..., case % 3] = np.where(on, (1 + g[case % 3]) * np.sign(q[..., case % 3]), q[..., case % 3])
+        for kind in range(3):
+            want = _inside_unit_reference(kind, q, g)
+            assert 0 < want.sum() < want.size or want.size < 8
+            np.testing.assert_array_equal(V.inside_unit(kind, q, g), want)
+            np.testing.assert_array_equal(V.inside_unit_xyz(kind, q[..., 0], q[..., 1], q[..., 2], g), want)
