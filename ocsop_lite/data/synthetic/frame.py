@@ -188,6 +188,7 @@ def observe_from_drive(scene: Scene, observed: np.ndarray, hopeless: np.ndarray,
     keep = V.reaches_volume(prims_l, dims, size, origin)
     sdirs = V.sensor_rays(sensor_rows, sensor_cols)                               # (rows, cols, 3) LiDAR frame
     sdirs_w = scene.to_world(sdirs)
+    sdirs_norm = np.linalg.norm(sdirs_w, axis=-1)                                 # (rows, cols): one for all poses
     XY, Z = dims[0] * dims[1], dims[2]
     obs2, hop2 = observed.reshape(XY, Z), hopeless.reshape(XY, Z)
     for vp in scene.drive:
@@ -195,7 +196,8 @@ def observe_from_drive(scene: Scene, observed: np.ndarray, hopeless: np.ndarray,
         if not len(columns):
             break
         rects = V.sensor_rects(prims_l, vp, sensor_rows, sensor_cols, keep=keep)
-        st, _, _, _ = R.cast(scene.to_world(vp), sdirs_w, scene.prims, rects, GROUND_Z, normals=False)
+        st, _, _, _ = R.cast(scene.to_world(vp), sdirs_w, scene.prims, rects, GROUND_Z, normals=False,
+                             dir_norm=sdirs_norm)
         st[vp[2] + st * sdirs[..., 2] > V.OCCLUDER_TOP_Z] = np.inf                  # above the scans' reach
         hit = np.isfinite(st)
         hr = np.where(hit, st, 2 * V.SENSOR_RANGE).astype(np.float32)              # horizontal distances

@@ -448,17 +448,19 @@ def _world_normals(nl: np.ndarray, A: np.ndarray) -> np.ndarray:
 
 
 def cast(origin, dirs, prims, rects, ground_z: float, *, normals: bool = True, max_dist: float = 400.0,
-         silhouettes: bool = False):
+         silhouettes: bool = False, dir_norm: np.ndarray | None = None):
     """Nearest hit of every ray of ``dirs`` (H, W, 3) from ``origin`` (3,).
 
     ``rects``: per primitive a list of [r0, r1, c0, c1] rectangles of rays to test.  Returns
     t (H, W) float32 ray parameter (inf: no hit), pid (H, W) int32 (primitive index, -2 ground,
     -1 none), normal (H, W, 3) float32 unit world normals (if ``normals``) and, if
     ``silhouettes``, a dict inst -> (r0, c0, bool mask) of every instance's unoccluded pixels.
+    ``dir_norm`` (H, W): ``np.linalg.norm(dirs, axis=-1)``, for callers that cast the same
+    directions from many origins (None: computed here).
     """
     H, W, _ = dirs.shape
     o = np.asarray(origin, dtype=np.float64)
-    t = _ground_t(o[2], dirs, ground_z, max_dist)                                    # (H, W) ground plane
+    t = _ground_t(o[2], dirs, ground_z, max_dist, dir_norm)                          # (H, W) ground plane
     pid = np.where(np.isfinite(t), -2, -1).astype(np.int32)
     nrm = np.zeros((H, W, 3), dtype=np.float32) if normals else None
     if normals:
@@ -559,13 +561,17 @@ class RayBins:
         return i0, i1, j0, j1, count
 
 
-def _ground_t(oz, dirs, ground_z: float, max_dist: float) -> np.ndarray:
+def _ground_t(oz, dirs, ground_z: float, max_dist: float, dir_norm: np.ndarray | None = None) -> np.ndarray:
     """Ray parameter (...,) of the rays dirs (..., 3) from height oz to the ground plane z = ground_z
-    (inf: upwards, or beyond max_dist)."""
+    (inf: upwards, or beyond max_dist); ``dir_norm`` the rays' lengths if known."""
     dz = dirs[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         tg = np.where(dz < 0, (ground_z - oz) / dz, np.inf).astype(np.float32)
-    tg[tg * np.linalg.norm(dirs, axis=-1) > max_dist] = np.inf
+    if dir_norm is None:
+        dir_norm = np.linalg.norm(dirs, axis=-1)
+    elif dir_norm.shape != dz.shape:
+        raise ValueError(f"dir_norm has shape {dir_norm.shape}, expected the rays' {dz.shape}")
+    tg[tg * dir_norm > max_dist] = np.inf
     return tg
 
 
