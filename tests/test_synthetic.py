@@ -938,6 +938,59 @@ def test_sensor_rays_culled_cast_equals_brute_force():
     assert set(np.unique(c[1][c[1] >= 0])) <= set(np.flatnonzero(keep))
 
 
+def _lidar_rects_reference(prims, viewpoint, n_cols):
+    """The per-primitive loop ``render.lidar_rects`` replaced (Python floats, ``math``)."""
+    lo, hi = prims.aabb()
+    vx, vy, vz = (float(v) for v in viewpoint)
+    out = []
+    for (lx, ly, lz), (hx, hy, hz) in zip(lo.tolist(), hi.tolist()):
+        x0, y0, z0 = lx - vx, ly - vy, lz - vz
+        x1, y1, z1 = hx - vx, hy - vy, hz - vz
+        rmin = math.hypot(max(x0, 0.0, -x1), max(y0, 0.0, -y1))
+        rmax = max(math.hypot(x, y) for x in (x0, x1) for y in (y0, y1))
+        if rmin > R.LIDAR_MAX_RANGE:
+            out.append([])
+            continue
+        el_hi = math.atan2(z1, rmin if z1 > 0 else rmax)
+        el_lo = math.atan2(z0, rmin if z0 < 0 else rmax)
+        r0 = min(max(math.floor((R.EL0 - el_hi) / R.LIDAR_EL_STEP), 0), R.LIDAR_ROWS)
+        r1 = min(max(math.ceil((R.EL0 - el_lo) / R.LIDAR_EL_STEP) + 1, 0), R.LIDAR_ROWS)
+        if r1 <= r0:
+            out.append([])
+        elif rmin == 0.0:
+            out.append([(r0, r1, 0, n_cols)])
+        else:
+            out.append(R.column_spans(x0, x1, y0, y1, r0, r1, n_cols))
+    return out
+
+
+def test_lidar_rects_equal_the_per_primitive_loop():
+    """Random primitives from random viewpoints (inside a footprint, beyond the range, across
+    the seam), then the current pose of street scenes: the same rectangles."""
+    rng = np.random.default_rng(13)
+    cases = seams = full_width = empty = 0
+    for trial in range(60):
+        prims = _random_prims(rng, 30)
+        lo, hi = prims.aabb()
+        vps = [rng.uniform((-5, -15, -2), (35, 15, 3)), 0.5 * (lo[0] + hi[0]) + (0, 0, 3.0),
+               0.5 * (lo[1] + hi[1]) - (0, 0, 3.0), np.array([-150.0, 0.0, 0.0])]
+        for vp in vps:
+            cols = int(rng.integers(8, 2500))
+            got = R.lidar_rects(prims, vp, cols)
+            assert got == _lidar_rects_reference(prims, vp, cols)
+            cases += 1
+            full_width += sum(len(r) == 1 and r[0][2:] == (0, cols) for r in got)
+    for index in range(4):
+        scene = LA.generate_scene(LA.frame_rng(3, index))
+        vp = scene.drive[0]
+        got = R.lidar_rects(scene.lidar_prims, vp)
+        assert got == _lidar_rects_reference(scene.lidar_prims, vp, R.LIDAR_COLS)
+        seams += sum(len(r) == 2 for r in got)
+        full_width += sum(len(r) == 1 and r[0][2:] == (0, R.LIDAR_COLS) for r in got)
+        empty += sum(not r for r in got)
+    assert cases == 240 and seams > 0 and full_width > 0 and empty > 0
+
+
 def _sensor_rects_reference(prims, viewpoint, rows, cols, keep=None):
     """The per-primitive loop ``visibility.sensor_rects`` replaced (Python floats, ``math``)."""
     lo, hi = prims.aabb()
@@ -996,6 +1049,13 @@ def test_sensor_rects_equal_the_per_primitive_loop():
             seams += sum(len(r) == 2 for r in got)
             full_width += sum(len(r) == 1 and r[0][2:] == (0, V.SENSOR_COLS) for r in got)
     assert cases == 240 and seams > 0 and full_width > 0
+
+
+def test_is_ground_class_equals_isin():
+    every = np.arange(256, dtype=np.uint8).reshape(4, 8, 8)                 # every uint8 value
+    for lab in (every, every.astype(np.int64), every.T):
+        np.testing.assert_array_equal(V.is_ground_class(lab), np.isin(lab, V.GROUND_CLASSES))
+    assert V.is_ground_class(every).sum() == len(V.GROUND_CLASSES)
 
 
 def test_never_observed_matches_reference():

@@ -187,31 +187,29 @@ def column_spans_many(x0, x1, y0, y1, n_cols: int) -> np.ndarray:
 def lidar_rects(prims, viewpoint, n_cols: int = LIDAR_COLS) -> list[list[tuple[int, int, int, int]]]:
     """Per primitive, the range-image rectangles [r0, r1, c0, c1] (one, or two across the
     azimuth seam) that can see it, from its world AABB: azimuths of the footprint corners,
-    elevations bounded with the nearest / farthest horizontal distance (conservative)."""
-    lo, hi = prims.aabb()
-    vx, vy, vz = (float(v) for v in viewpoint)
-    out = []
-    for (lx, ly, lz), (hx, hy, hz) in zip(lo.tolist(), hi.tolist()):            # python floats: scalar maths
-        x0, y0, z0 = lx - vx, ly - vy, lz - vz
-        x1, y1, z1 = hx - vx, hy - vy, hz - vz
-        dx = max(x0, 0.0, -x1)
-        dy = max(y0, 0.0, -y1)
-        rmin = math.hypot(dx, dy)
-        rmax = max(math.hypot(x, y) for x in (x0, x1) for y in (y0, y1))
-        if rmin > LIDAR_MAX_RANGE:
-            out.append([])
-            continue
-        el_hi = math.atan2(z1, rmin if z1 > 0 else rmax)
-        el_lo = math.atan2(z0, rmin if z0 < 0 else rmax)
-        r0 = min(max(math.floor((EL0 - el_hi) / LIDAR_EL_STEP), 0), LIDAR_ROWS)
-        r1 = min(max(math.ceil((EL0 - el_lo) / LIDAR_EL_STEP) + 1, 0), LIDAR_ROWS)
-        if r1 <= r0:
-            out.append([])
-            continue
-        if rmin == 0.0:
-            out.append([(r0, r1, 0, n_cols)])
-            continue
-        out.append(column_spans(x0, x1, y0, y1, r0, r1, n_cols))
+    elevations bounded with the nearest / farthest horizontal distance (conservative).
+
+    All primitives at once in float64 numpy; the formulas of the per-primitive loop kept in
+    ``tests/test_synthetic.py`` as the reference (Python floats with ``math``), with which it is
+    compared on random and street scenes: equal up to the rounding of numpy's ``hypot`` /
+    ``arctan2`` against ``math``'s (conservative either way)."""
+    lo, hi = prims.aabb()                                                           # (P, 3) each
+    v = np.asarray(viewpoint, np.float64)
+    x0, y0, z0 = (lo - v).T                                                         # (P,) each
+    x1, y1, z1 = (hi - v).T
+    rmin = np.hypot(np.maximum(np.maximum(x0, 0.0), -x1), np.maximum(np.maximum(y0, 0.0), -y1))
+    rmax = np.maximum(np.maximum(np.hypot(x0, y0), np.hypot(x0, y1)), np.maximum(np.hypot(x1, y0), np.hypot(x1, y1)))
+    el_hi = np.arctan2(z1, np.where(z1 > 0, rmin, rmax))
+    el_lo = np.arctan2(z0, np.where(z0 < 0, rmin, rmax))
+    r0 = np.clip(np.floor((EL0 - el_hi) / LIDAR_EL_STEP), 0, LIDAR_ROWS).astype(np.int64)
+    r1 = np.clip(np.ceil((EL0 - el_lo) / LIDAR_EL_STEP) + 1, 0, LIDAR_ROWS).astype(np.int64)
+    live = (rmin <= LIDAR_MAX_RANGE) & (r1 > r0)
+    spans = column_spans_many(x0, x1, y0, y1, n_cols)                               # (P, 2) c0, c1
+    out: list[list[tuple[int, int, int, int]]] = [[] for _ in range(len(lo))]
+    c0s, c1s, r0s, r1s = spans[:, 0].tolist(), spans[:, 1].tolist(), r0.tolist(), r1.tolist()
+    above = (rmin == 0.0).tolist()                                                  # the sensor inside its footprint
+    for n in np.flatnonzero(live).tolist():
+        out[n] = [(r0s[n], r1s[n], 0, n_cols)] if above[n] else wrap_span(r0s[n], r1s[n], c0s[n], c1s[n], n_cols)
     return out
 
 

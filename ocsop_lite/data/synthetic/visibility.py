@@ -359,6 +359,33 @@ def observed_by_sensor(hrange: np.ndarray, viewpoint, dims=FULL_DIMS, size=FULL_
     return seen.reshape(dims) if whole else seen
 
 
+def _runs(values) -> list[tuple[int, int]]:
+    """Sorted integers as runs (first, last) of consecutive values."""
+    out: list[list[int]] = []
+    for v in sorted(set(int(x) for x in values)):
+        if out and v == out[-1][1] + 1:
+            out[-1][1] = v
+        else:
+            out.append([v, v])
+    return [(a, b) for a, b in out]
+
+
+GROUND_RUNS = _runs(GROUND_CLASSES)          # (9, 12), (17, 17)
+
+
+def is_ground_class(labels: np.ndarray) -> np.ndarray:
+    """``np.isin(labels, GROUND_CLASSES)``; for uint8 labels one unsigned range test per run of
+    consecutive ids (``labels - first <= last - first`` wraps below ``first``), about 4x faster."""
+    labels = np.asarray(labels)
+    if labels.dtype != np.uint8:
+        return np.isin(labels, GROUND_CLASSES)
+    out = None
+    for a, b in GROUND_RUNS:
+        m = (labels - np.uint8(a)) <= np.uint8(b - a)
+        out = m if out is None else (out | m)
+    return out
+
+
 def never_observed(labels: np.ndarray) -> np.ndarray:
     """bool (X, Y, Z): voxels no line of sight can reach: below the lowest ground-class voxel of
     their column (underground; the ground occludes them from every viewpoint) or occupied with
@@ -366,7 +393,7 @@ def never_observed(labels: np.ndarray) -> np.ndarray:
     X, Y, Z = labels.shape
     if not labels.any():                                                               # nothing occludes
         return np.zeros(labels.shape, dtype=bool)
-    ground = np.isin(labels, GROUND_CLASSES)
+    ground = is_ground_class(labels)
     has = ground.any(axis=2)
     k0 = np.where(has, np.argmax(ground, axis=2), 0)                                  # (X, Y)
     under = np.arange(Z)[None, None, :] < k0[..., None]
