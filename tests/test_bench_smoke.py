@@ -5,6 +5,7 @@ the workload built by ``build_model`` and its probe) are checked on cases whose 
 known."""
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -174,3 +175,21 @@ def test_pipeline_benchmark_times_real_training_steps():
     assert pipeline.main(["--steps", "3"]) == 2                               # too few steps to drop the warm-up
     assert pipeline.main(["--modes", "disk", "tape"]) == 2                    # no such mode
     assert pipeline.main(["--modes", "stream1r2", "--prefetch", "2", "0"]) == 2   # a depth must be >= 1
+
+
+def test_frame_step_pairs_time_a_step_then_a_frame(workload):
+    """Issue 12's paired ratio: one (stage-3 step, lite frame) pair a frame, frame / step each,
+    the median of them; the model is left as training_section leaves it (eval, all trainable)."""
+    from ocsop_lite.bench.run import frame_step_pairs
+
+    m = workload.model
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    try:
+        r = frame_step_pairs(workload, contextlib.nullcontext(), frames=range(1, 3))
+    finally:
+        m.load_state_dict(before)                       # the module's other tests keep their weights
+    assert r["frames"] == [1, 2] and len(r["pairs_ms"]) == 2
+    assert all(st > 0 and f > 0 for st, f in r["pairs_ms"])
+    assert r["ratios"] == [f / st for st, f in r["pairs_ms"]]
+    assert r["median_ratio"] == (r["ratios"][0] + r["ratios"][1]) / 2
+    assert not m.training and all(p.requires_grad for p in m.parameters())

@@ -55,7 +55,11 @@ What is measured, all in the same process and run (so ratios compare like with l
   once, the worst case, outside ``--quick``).
 * ``full``: the full preset's forward (time, peak memory, each part's share).
 * ``synthetic_frame_ms``: one full-resolution synthetic frame by ``generate_frame``
-  (``synthetic_frame_parts_ms``: the generator's own split of it).
+  (``synthetic_frame_parts_ms``: the generator's own split of it); ``synthetic_frame_lite_ms``
+  (``_parts_ms``): one lite training item of the stream (``stream.render_item``), the medians of
+  frames 1-5; ``synthetic_frame_lite_vs_step`` (lite preset): issue 12's ratio in five adjacent
+  pairs, a stage-3 step and then a lite frame, back to back (``run.frame_step_pairs``), whose
+  median ratio is the target's figure.
 * ``peak_mem_mb``: CPU: peak RSS *increase* over the RSS before the call, per stage, by
   resetting the kernel's high-water mark (``/proc/self/clear_refs`` = 5, then ``VmHWM`` of
   ``/proc/self/status``; freed heap is returned first with ``malloc_trim``), plus the

@@ -380,6 +380,46 @@ def synthetic_frame(sequence: str = "08", seed: int = 0, preset: str = "lite") -
     return {"full": full, "lite": lite, "full_parts": full_parts, "lite_parts": lite_parts}
 
 
+def frame_step_pairs(w: Workload, autocast, frames=range(1, 6), seed: int = 0) -> dict:
+    """Issue 12's ratio measured in adjacent pairs: for each stream frame of ``frames`` (those
+    ``synthetic_frame`` times), one stage-3 optimiser step of the workload (as
+    ``training_section`` times it), then that frame's ``stream.render_item`` at the workload's
+    preset, back to back, so that the two see the same phase of the machine.  (On the 2-core
+    machines of this project the speed of the same command drifts by up to 30 % within minutes,
+    and ``train_stage_ms.stage3`` and ``synthetic_frame_lite_ms`` are taken a minute apart.)
+    After one warm-up step and frame 0.  Returns {"pairs_ms": [[step, frame], ...], "ratios":
+    [frame / step, ...], "median_ratio"}."""
+    from ..data.synthetic.stream import render_item
+    from ..training import configure_stage
+
+    cfg, m = w.cfg, w.model
+    pairs = []
+    try:
+        with autocast:
+            m.train()
+            params = configure_stage(m, 3, train_backbone=cfg.train.stage2_backbone)
+            opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+            with w.candidates(True):
+                optimiser_step(w, 3, params, opt)                  # warm
+                render_item(cfg, seed, 0)
+                sync = torch.cuda.synchronize if w.device.type == "cuda" else (lambda: None)
+                for index in frames:
+                    sync()
+                    t0 = time.perf_counter()
+                    optimiser_step(w, 3, params, opt)
+                    sync()
+                    t1 = time.perf_counter()
+                    render_item(cfg, seed, index)
+                    t2 = time.perf_counter()
+                    pairs.append([(t1 - t0) * 1e3, (t2 - t1) * 1e3])
+    finally:
+        m.requires_grad_(True)
+        m.eval()
+    ratios = [f / st for st, f in pairs]
+    return {"pairs_ms": pairs, "ratios": ratios, "median_ratio": statistics.median(ratios),
+            "frames": list(frames)}
+
+
 # --------------------------------------------------------------------------- the run
 def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = False, skip_full: bool = False,
                   reps: int | None = None, threads: int | None = None, bf16: bool = False, log=None) -> dict:
@@ -498,6 +538,12 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
         sf = synthetic_frame()
         res["synthetic_frame_ms"], res["synthetic_frame_parts_ms"] = sf["full"], sf["full_parts"]
         res["synthetic_frame_lite_ms"], res["synthetic_frame_lite_parts_ms"] = sf["lite"], sf["lite_parts"]
+        if preset == "lite":
+            log("synthetic lite frame beside a stage-3 step, five pairs")
+            res["synthetic_frame_lite_vs_step"] = frame_step_pairs(w, autocast)
+            notes.append("issue 12's ratio: the median of five adjacent (stage-3 step, lite frame) pairs "
+                         "(synthetic_frame_lite_vs_step); from the separate medians, taken a minute apart: "
+                         f"{sf['lite'] / train['total']:.3f}")
 
     res["peak_mem_mb"] = {"forward": {k: v["delta_mb"] for k, v in mem_fwd.items()},
                           "train_stage": {k: v["delta_mb"] for k, v in mem_train.items()},

@@ -65,7 +65,9 @@ def target_verdicts(res: dict) -> list:
     add("issue 13: stage-3 training step (ms)", t["total"], TARGETS["issue13_train_step_total_ms"])
     add("issue 13: full preset forward (ms)", full.get("forward_ms"), TARGETS["issue13_full_forward_ms"])
     lite_frame = res.get("synthetic_frame_lite_ms")
-    add("issue 12: streamed lite frame / stage-3 step", lite_frame / t["total"] if lite_frame else None,
+    paired = (res.get("synthetic_frame_lite_vs_step") or {}).get("median_ratio")
+    add("issue 12: streamed lite frame / stage-3 step" + (" (median of adjacent pairs)" if paired else ""),
+        paired if paired else (lite_frame / t["total"] if lite_frame else None),
         TARGETS["issue12_lite_frame_per_step"], unit="ratio")
     return out
 
