@@ -495,6 +495,9 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
     log("profile")
     with torch.no_grad(), autocast:
         res["profile_forward_top_ops"] = profile_top(lambda: w.forward(3), dev)
+    if preset == "lite" and not quick:
+        log("a stage-3 step, then a lite stream frame: five pairs")
+        res["synthetic_frame_lite_vs_step"] = frame_step_pairs(w, autocast)
     mem_base = peak_mem(lambda: None, dev)["peak_mb"]
     del w, inputs
     gc.collect()
@@ -538,9 +541,7 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
         sf = synthetic_frame()
         res["synthetic_frame_ms"], res["synthetic_frame_parts_ms"] = sf["full"], sf["full_parts"]
         res["synthetic_frame_lite_ms"], res["synthetic_frame_lite_parts_ms"] = sf["lite"], sf["lite_parts"]
-        if preset == "lite":
-            log("synthetic lite frame beside a stage-3 step, five pairs")
-            res["synthetic_frame_lite_vs_step"] = frame_step_pairs(w, autocast)
+        if res.get("synthetic_frame_lite_vs_step"):
             notes.append("issue 12's ratio: the median of five adjacent (stage-3 step, lite frame) pairs "
                          "(synthetic_frame_lite_vs_step); from the separate medians, taken a minute apart: "
                          f"{sf['lite'] / train['total']:.3f}")

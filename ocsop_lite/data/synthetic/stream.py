@@ -50,8 +50,8 @@ How one item is made, and how it differs from the same scene written and read ba
   grid, then, at 0.2 m: every voxel of an unobserved output voxel unknown, the never-observed
   voxels (underground, inside solids: ``visibility.never_observed``) unknown, foliage
   penetration (``FOLIAGE_DEPTH_VOXELS``), as on disk; then the one majority downsampling of
-  ``load_target`` (``fast_downsample_labels``: ``geometry.downsample_labels`` on 21 bins,
-  tested equal, about 5x faster).  The output-grid pass gets an empty label grid, so it
+  ``load_target`` (``fast_downsample_labels``: ``geometry.downsample_labels`` on 21 bins
+  for the mixed blocks only, tested equal, about 10x faster).  The output-grid pass gets an empty label grid, so it
   excludes nothing and penetrates nothing itself.  On disk the free-space test is made per
   0.2 m voxel, so the two disagree on the rim of the unknown regions: over six frames 98.8 %
   of the output voxels agree at scale 2 (98.2 % at scale 4), 99.98 % (99.7 %) where both know
@@ -70,11 +70,13 @@ How one item is made, and how it differs from the same scene written and read ba
 We chose: one item per frame, no augmentation (the world itself is the randomness); the
 val split stays on disk (written by ``make-data``), only training streams.  Cost (CPU seconds
 per lite item, 128 x 128 x 16 grid, quiet 2-core AMD EPYC, one thread, medians of 12 frames,
-seven alternating pairs of processes): 0.60 a frame (0.53-0.77) against 0.79 (0.77-1.02) for the
-code before round 14 (edge rays, the slower casts), of which the camera (``render_camera``:
-casting, shadows, shading) about 0.19-0.25 and the drive's visibility 0.18-0.24 of those runs;
-``bench``: a lite frame of 0.47-0.59 against a stage-3 step of 0.48-0.51 on the same machine in
-five runs, 0.94-1.16 steps (1.57 before; docs/benchmarks.md lists the runs).  So
+alternating pairs of processes): round 14's code 0.60 a frame (0.53-0.77) against 0.79
+(0.77-1.02) before it (edge rays, the slower casts); round 15's exact speed-ups (the same bytes)
+0.45-0.53 (median 0.47) against 0.52-0.57 (0.55) for round 14's, five pairs, of which the camera
+(``render_camera``: casting, shadows, shading) about 0.19-0.22 and the drive's visibility
+0.15-0.19.  ``bench``: a stage-3 step and then a lite frame, back to back, five pairs a run:
+the frame is 0.77, 0.78 and 0.82 of its step (medians of three runs; single pairs 0.72-0.96;
+1.57 before round 14, about one after it; docs/benchmarks.md lists the runs).  So
 ``training.batches`` generates in DataLoader workers
 (cfg.train.num_workers), each on one thread, numpy's BLAS included (``threads.worker_init``:
 left at one thread per CPU it reached into the training process's core; OpenCV keeps the
