@@ -290,7 +290,9 @@ def _lite() -> Config:
         unet=UNetConfig(channels=(16, 32, 96), head_channels=16, head_branch_convs=1, head_dilations=(1, 3),
                         head_upsample="shuffle", process_dilations=((), (1, 2, 3, 3)), reduction=2, inner_min=16),
         fusion=FusionConfig(level=2),
-        train=TrainConfig(steps=(200, 500, 200), lr=1e-3, stream_reuse=2, det_stream_reuse=2))   # a streamed scene serves 2 steps
+        # a new SSC scene every step (a lite frame costs 0.8 of a step since round 15, and the worker
+        # keeps up); a detection scene serves 2 steps (stage 2's steps cost less than a frame)
+        train=TrainConfig(steps=(200, 500, 200), lr=1e-3, stream_reuse=1, det_stream_reuse=2))
 
 
 def _full() -> Config:

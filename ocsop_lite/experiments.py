@@ -513,7 +513,8 @@ def demo(out_dir, *, cfg: Config, device="cpu", seed: int = 0, progress: bool = 
     """The main job: data -> stage 1 once -> arms I, III (=SSC) and the diagnostics
     I (no fusion), I (GT boxes) -> report. ``stream`` (default: on when the synthetic world's
     stream exists, ``stream_available``) trains on frames made on the fly in a worker process
-    (``train.num_workers`` at least 1), each scene used ``train.stream_reuse`` times (lite: 2);
+    (``train.num_workers`` at least 1), each scene used ``train.stream_reuse`` times (lite: 1; the
+    detection stream ``train.det_stream_reuse``, lite: 2);
     then only the ``val_frames`` validation frames are written."""
     from .checkpoint import export_weights, model_from_checkpoint
     from .data.dataset import collate

@@ -413,12 +413,16 @@ def test_streaming_datasets_for_training():
         S.streaming_datasets(CFG, seed=4, det_reuse=0)
 
 
-def test_lite_preset_streams_reuse_each_scene_twice():
-    # the demo's and the shipped ablation's data: both streams use each scene twice
+def test_lite_preset_streams_a_new_ssc_scene_every_step():
+    # the demo's and the ablation's data since round 15: a new SSC scene every step, each
+    # detection scene twice; --set train.stream_reuse=2 gives the shipped figures' rule back
     from ocsop_lite.experiments import training_sets
 
     ssc, det = training_sets(CFG, 3, None, None, stream=True)
-    assert (ssc.reuse, det.reuse, ssc.targets, det.targets) == (2, 2, True, False)
+    assert (ssc.reuse, det.reuse, ssc.targets, det.targets) == (1, 2, True, False)
+    old = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, stream_reuse=2))
+    ssc, det = training_sets(old, 3, None, None, stream=True)
+    assert (ssc.reuse, det.reuse) == (2, 2)
 
 
 def test_streamed_runs_make_their_scenes_in_a_worker():
