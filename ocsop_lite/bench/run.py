@@ -388,7 +388,7 @@ def frame_step_pairs(w: Workload, autocast, frames=range(1, 6), seed: int = 0) -
     machines of this project the speed of the same command drifts by up to 30 % within minutes,
     and ``train_stage_ms.stage3`` and ``synthetic_frame_lite_ms`` are taken a minute apart.)
     After one warm-up step and frame 0.  Returns {"pairs_ms": [[step, frame], ...], "ratios":
-    [frame / step, ...], "median_ratio"}."""
+    [frame / step, ...], "median_ratio", "frames"}."""
     from ..data.synthetic.stream import render_item
     from ..training import configure_stage
 
