@@ -253,6 +253,12 @@ class StageResult:
     checkpoint: str
 
 
+def optimiser(cfg: Config, params) -> torch.optim.AdamW:
+    """The training optimiser: AdamW at ``cfg.train.lr`` and ``cfg.train.weight_decay`` (the
+    benchmarks build the same one)."""
+    return torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+
+
 def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: int, steps: int,
                 out_dir, device: torch.device, resume: bool = False, minutes: float | None = None,
                 ckpt_every: int = 50, log_every: int = 10, progress: bool = True,
@@ -275,7 +281,7 @@ def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: in
     params = configure_stage(core, stage, train_backbone=cfg.train.stage2_backbone)
     if wrap is not None:
         model = wrap(core)
-    opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    opt = optimiser(cfg, params)
     start, history = 0, []
     last = out_dir / "last.pt"
     if resume and last.exists():

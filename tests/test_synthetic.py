@@ -938,6 +938,14 @@ def test_sensor_rays_culled_cast_equals_brute_force():
     assert set(np.unique(c[1][c[1] >= 0])) <= set(np.flatnonzero(keep))
 
 
+def _rect_viewpoints(rng, prims, far: float) -> list[np.ndarray]:
+    """Viewpoints for the culling-rectangle tests: a random one, one above primitive 0, one
+    below primitive 1 (inside their footprints: every azimuth), one at x = ``far`` (out of range)."""
+    lo, hi = prims.aabb()
+    return [rng.uniform((-5, -15, -2), (35, 15, 3)), 0.5 * (lo[0] + hi[0]) + (0, 0, 3.0),
+            0.5 * (lo[1] + hi[1]) - (0, 0, 3.0), np.array([far, 0.0, 0.0])]
+
+
 def _lidar_rects_reference(prims, viewpoint, n_cols):
     """The per-primitive loop ``render.lidar_rects`` replaced (Python floats, ``math``)."""
     lo, hi = prims.aabb()
@@ -971,10 +979,7 @@ def test_lidar_rects_equal_the_per_primitive_loop():
     cases = seams = full_width = empty = 0
     for trial in range(60):
         prims = _random_prims(rng, 30)
-        lo, hi = prims.aabb()
-        vps = [rng.uniform((-5, -15, -2), (35, 15, 3)), 0.5 * (lo[0] + hi[0]) + (0, 0, 3.0),
-               0.5 * (lo[1] + hi[1]) - (0, 0, 3.0), np.array([-150.0, 0.0, 0.0])]
-        for vp in vps:
+        for vp in _rect_viewpoints(rng, prims, far=-150.0):
             cols = int(rng.integers(8, 2500))
             got = R.lidar_rects(prims, vp, cols)
             assert got == _lidar_rects_reference(prims, vp, cols)
@@ -1031,10 +1036,7 @@ def test_sensor_rects_equal_the_per_primitive_loop():
     cases = 0
     for trial in range(60):
         prims = _random_prims(rng, 30)
-        lo, hi = prims.aabb()
-        vps = [rng.uniform((-5, -15, -2), (35, 15, 3)), 0.5 * (lo[0] + hi[0]) + (0, 0, 3.0),
-               0.5 * (lo[1] + hi[1]) - (0, 0, 3.0), np.array([-250.0, 0.0, 0.0])]
-        for vp in vps:
+        for vp in _rect_viewpoints(rng, prims, far=-250.0):
             rows, cols = int(rng.integers(2, 120)), int(rng.integers(8, 700))
             keep = rng.random(len(prims)) < 0.8 if trial % 2 else None
             assert V.sensor_rects(prims, vp, rows, cols, keep=keep) == _sensor_rects_reference(prims, vp, rows, cols, keep)

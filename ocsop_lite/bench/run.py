@@ -86,12 +86,11 @@ def training_section(w: Workload, inputs: dict, reps: int, autocast, heavy: bool
     ``heavy`` (the full preset on a CPU, seconds per step): no per-part steps, and each stage
     step is one call that gives both its time and its peak memory."""
     from .. import losses
-    from ..training import configure_stage, stage_loss
+    from ..training import configure_stage, optimiser, stage_loss
 
     cfg, m, b, dev = w.cfg, w.model, w.batch, w.device
     e = cfg.edd
-    adamw = lambda params: torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)  # noqa: E731
-    o_edd, o_unet, o_det, o_fus = (adamw(part.parameters()) for part in (m.edd, m.unet, m.detector, m.fusion))
+    o_edd, o_unet, o_det, o_fus = (optimiser(cfg, part.parameters()) for part in (m.edd, m.unet, m.detector, m.fusion))
 
     def step(o, loss):
         o.zero_grad(set_to_none=True)
@@ -134,7 +133,7 @@ def training_section(w: Workload, inputs: dict, reps: int, autocast, heavy: bool
                 train[name] = time_ms(fn, device=dev, reps=reps)["median"]
             for stage in (1, 2, 3):
                 params = configure_stage(m, stage, train_backbone=cfg.train.stage2_backbone)
-                opt = adamw(params)
+                opt = optimiser(cfg, params)
                 with w.candidates(stage == 3):                     # stage 2 trains the head on its own peaks
                     fn = lambda: optimiser_step(w, stage, params, opt)      # noqa: E731
                     if heavy:                                      # one call: its time and its peak memory
@@ -335,10 +334,10 @@ def full_section(dev: torch.device, autocast) -> dict:
 def full_train_step(w: Workload, autocast) -> dict:
     """One stage-3 training step of the full preset (forward, losses, backward, AdamW): one call
     (after a warm-up call), its time and the process's peak memory during it."""
-    from ..training import configure_stage
+    from ..training import configure_stage, optimiser
 
     params = configure_stage(w.model, 3, train_backbone=w.cfg.train.stage2_backbone)
-    opt = torch.optim.AdamW(params, lr=w.cfg.train.lr, weight_decay=w.cfg.train.weight_decay)
+    opt = optimiser(w.cfg, params)
     fn = lambda: optimiser_step(w, 3, params, opt)      # noqa: E731
     try:
         w.model.train()
@@ -390,7 +389,7 @@ def frame_step_pairs(w: Workload, autocast, frames=range(1, 6), seed: int = 0) -
     After one warm-up step and frame 0.  Returns {"pairs_ms": [[step, frame], ...], "ratios":
     [frame / step, ...], "median_ratio", "frames"}."""
     from ..data.synthetic.stream import render_item
-    from ..training import configure_stage
+    from ..training import configure_stage, optimiser
 
     cfg, m = w.cfg, w.model
     pairs = []
@@ -398,7 +397,7 @@ def frame_step_pairs(w: Workload, autocast, frames=range(1, 6), seed: int = 0) -
         with autocast:
             m.train()
             params = configure_stage(m, 3, train_backbone=cfg.train.stage2_backbone)
-            opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+            opt = optimiser(cfg, params)
             with w.candidates(True):
                 optimiser_step(w, 3, params, opt)                  # warm
                 render_item(cfg, seed, 0)

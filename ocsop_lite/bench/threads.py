@@ -41,7 +41,7 @@ def _child(steps: int, max_seconds: float) -> dict:
     from ..data.dataset import SemanticKITTIDataset, collate
     from ..data.samples import find_samples
     from ..model.ocsop import build_model
-    from ..training import configure_stage, stage_loss
+    from ..training import configure_stage, optimiser, stage_loss
 
     cfg = get_config("lite")
     torch.manual_seed(0)
@@ -49,7 +49,7 @@ def _child(steps: int, max_seconds: float) -> dict:
     ds = SemanticKITTIDataset(root, cfg, split=["00", "08"], cache=True)
     model = build_model(cfg, "III").train()
     params = configure_stage(model, 1)
-    opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    opt = optimiser(cfg, params)
     times, t_end = [], time.perf_counter() + max_seconds
     for i in range(steps + 2):
         t0 = time.perf_counter()

@@ -184,6 +184,32 @@ def column_spans_many(x0, x1, y0, y1, n_cols: int) -> np.ndarray:
     return np.stack([np.nan_to_num(c0), np.nan_to_num(c1)], axis=1).astype(np.int64)
 
 
+def footprint_bounds(prims, viewpoint) -> tuple[np.ndarray, ...]:
+    """The primitives' axis-aligned bounds relative to ``viewpoint`` and their footprints'
+    horizontal reach: x0, y0, z0, x1, y1, z1, rmin (nearest), rmax (farthest corner), (P,)
+    float64 each (the shared first half of ``lidar_rects`` and ``visibility.sensor_rects``)."""
+    lo, hi = prims.aabb()                                                           # (P, 3) each
+    v = np.asarray(viewpoint, np.float64)
+    x0, y0, z0 = (lo - v).T                                                         # (P,) each
+    x1, y1, z1 = (hi - v).T
+    rmin = np.hypot(np.maximum(np.maximum(x0, 0.0), -x1), np.maximum(np.maximum(y0, 0.0), -y1))
+    rmax = np.maximum(np.maximum(np.hypot(x0, y0), np.hypot(x0, y1)), np.maximum(np.hypot(x1, y0), np.hypot(x1, y1)))
+    return x0, y0, z0, x1, y1, z1, rmin, rmax
+
+
+def panorama_rects(x0, x1, y0, y1, r0, r1, live, above, n_cols: int) -> list[list[tuple[int, int, int, int]]]:
+    """Per primitive its panoramic rectangles from its rows r0..r1 (int (P,)): none where not
+    ``live``, every column where ``above`` (the sensor inside its footprint), else the
+    footprint's columns (``column_spans_many``) split at the seam (``wrap_span``)."""
+    spans = column_spans_many(x0, x1, y0, y1, n_cols)                               # (P, 2) c0, c1
+    out: list[list[tuple[int, int, int, int]]] = [[] for _ in range(len(x0))]
+    c0s, c1s = spans[:, 0].tolist(), spans[:, 1].tolist()
+    r0s, r1s, ab = np.asarray(r0).tolist(), np.asarray(r1).tolist(), np.asarray(above).tolist()
+    for n in np.flatnonzero(live).tolist():
+        out[n] = [(r0s[n], r1s[n], 0, n_cols)] if ab[n] else wrap_span(r0s[n], r1s[n], c0s[n], c1s[n], n_cols)
+    return out
+
+
 def lidar_rects(prims, viewpoint, n_cols: int = LIDAR_COLS) -> list[list[tuple[int, int, int, int]]]:
     """Per primitive, the range-image rectangles [r0, r1, c0, c1] (one, or two across the
     azimuth seam) that can see it, from its world AABB: azimuths of the footprint corners,
@@ -193,24 +219,13 @@ def lidar_rects(prims, viewpoint, n_cols: int = LIDAR_COLS) -> list[list[tuple[i
     ``tests/test_synthetic.py`` as the reference (Python floats with ``math``), with which it is
     compared on random and street scenes: equal up to the rounding of numpy's ``hypot`` /
     ``arctan2`` against ``math``'s (conservative either way)."""
-    lo, hi = prims.aabb()                                                           # (P, 3) each
-    v = np.asarray(viewpoint, np.float64)
-    x0, y0, z0 = (lo - v).T                                                         # (P,) each
-    x1, y1, z1 = (hi - v).T
-    rmin = np.hypot(np.maximum(np.maximum(x0, 0.0), -x1), np.maximum(np.maximum(y0, 0.0), -y1))
-    rmax = np.maximum(np.maximum(np.hypot(x0, y0), np.hypot(x0, y1)), np.maximum(np.hypot(x1, y0), np.hypot(x1, y1)))
+    x0, y0, z0, x1, y1, z1, rmin, rmax = footprint_bounds(prims, viewpoint)
     el_hi = np.arctan2(z1, np.where(z1 > 0, rmin, rmax))
     el_lo = np.arctan2(z0, np.where(z0 < 0, rmin, rmax))
     r0 = np.clip(np.floor((EL0 - el_hi) / LIDAR_EL_STEP), 0, LIDAR_ROWS).astype(np.int64)
     r1 = np.clip(np.ceil((EL0 - el_lo) / LIDAR_EL_STEP) + 1, 0, LIDAR_ROWS).astype(np.int64)
     live = (rmin <= LIDAR_MAX_RANGE) & (r1 > r0)
-    spans = column_spans_many(x0, x1, y0, y1, n_cols)                               # (P, 2) c0, c1
-    out: list[list[tuple[int, int, int, int]]] = [[] for _ in range(len(lo))]
-    c0s, c1s, r0s, r1s = spans[:, 0].tolist(), spans[:, 1].tolist(), r0.tolist(), r1.tolist()
-    above = (rmin == 0.0).tolist()                                                  # the sensor inside its footprint
-    for n in np.flatnonzero(live).tolist():
-        out[n] = [(r0s[n], r1s[n], 0, n_cols)] if above[n] else wrap_span(r0s[n], r1s[n], c0s[n], c1s[n], n_cols)
-    return out
+    return panorama_rects(x0, x1, y0, y1, r0, r1, live, rmin == 0.0, n_cols)    # above: the sensor in its footprint
 
 
 # --------------------------------------------------------------------------- intersection

@@ -39,7 +39,7 @@ import math
 import numpy as np
 
 from ...config import FULL_DIMS, FULL_VOXEL_SIZE, VOXEL_ORIGIN
-from .render import LIDAR_EL, LIDAR_EL_STEP, column_spans_many, wrap_span
+from .render import LIDAR_EL, LIDAR_EL_STEP, footprint_bounds, panorama_rects
 from .shapes import GROUND_Z, OTHER_GROUND, PARKING, ROAD, SIDEWALK, TERRAIN
 
 GROUND_CLASSES = (ROAD, PARKING, SIDEWALK, OTHER_GROUND, TERRAIN)
@@ -179,10 +179,7 @@ def points_to_flat_index(points: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZ
     """Flat (X, Y, Z) C-order voxel index of points (N, 3) inside the grid."""
     f = (np.asarray(points, np.float64) - np.asarray(origin, np.float64)) / size     # (N, 3) voxel units
     np.floor(f, out=f)
-    x, y, z = f[:, 0], f[:, 1], f[:, 2]                 # the bounds on the floats: no (N, 3) ints, no reduce
-    ok = (x >= 0) & (x < dims[0]) & (y >= 0) & (y < dims[1]) & (z >= 0) & (z < dims[2])
-    idx = f[ok].astype(np.int64)
-    return (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    return _flat_index_of_cells(f[:, 0], f[:, 1], f[:, 2], dims)
 
 
 def ray_ends_to_flat_index(viewpoint, t: np.ndarray, dirs: np.ndarray, dims=FULL_DIMS, size=FULL_VOXEL_SIZE,
@@ -192,15 +189,19 @@ def ray_ends_to_flat_index(viewpoint, t: np.ndarray, dirs: np.ndarray, dims=FULL
     the same order, so the same indices (tested)."""
     t = np.asarray(t, np.float64)
     dirs = np.asarray(dirs)
-    ok = np.ones(len(t), dtype=bool)
     cells = []
     for ax in range(3):
         f = (float(viewpoint[ax]) + t * dirs[:, ax].astype(np.float64) - float(origin[ax])) / size   # (N,)
-        np.floor(f, out=f)
-        ok &= (f >= 0) & (f < dims[ax])
-        cells.append(f)
-    x, y, z = (c[ok].astype(np.int64) for c in cells)
-    return (x * dims[1] + y) * dims[2] + z
+        cells.append(np.floor(f, out=f))
+    return _flat_index_of_cells(*cells, dims)
+
+
+def _flat_index_of_cells(x: np.ndarray, y: np.ndarray, z: np.ndarray, dims) -> np.ndarray:
+    """Flat C-order index of the floored voxel coordinates x, y, z (N,) float64 that lie inside
+    ``dims`` (the bounds tested on the floats: no (N, 3) ints, no reduction)."""
+    ok = (x >= 0) & (x < dims[0]) & (y >= 0) & (y < dims[1]) & (z >= 0) & (z < dims[2])
+    xi, yi, zi = (c[ok].astype(np.int64) for c in (x, y, z))
+    return (xi * dims[1] + yi) * dims[2] + zi
 
 
 # --------------------------------------------------------------------------- visibility
@@ -290,16 +291,10 @@ def sensor_rects(prims, viewpoint, rows: int = SENSOR_ROWS, cols: int = SENSOR_C
     formulas as the per-primitive loop of ``tests/test_synthetic.py``'s reference (there in
     Python floats with ``math``), with which it is compared on random and street scenes: equal up
     to the rounding of numpy's ``hypot`` / ``arctan2`` against ``math``'s (conservative either way)."""
-    lo, hi = prims.aabb()                                                           # (P, 3) each
-    v = np.asarray(viewpoint, np.float64)
-    P = len(lo)
-    keep = np.ones(P, bool) if keep is None else np.asarray(keep, bool)
-    x0, y0, z0 = (lo - v).T                                                         # (P,) each
-    x1, y1, z1 = (hi - v).T
+    x0, y0, z0, x1, y1, z1, rmin, rmax = footprint_bounds(prims, viewpoint)
+    keep = np.ones(len(x0), bool) if keep is None else np.asarray(keep, bool)
     t0 = float(SENSOR_TAN[0])
     step = float((SENSOR_TAN[0] - SENSOR_TAN[1]) / (rows - 1))
-    rmin = np.hypot(np.maximum(np.maximum(x0, 0.0), -x1), np.maximum(np.maximum(y0, 0.0), -y1))
-    rmax = np.maximum(np.maximum(np.hypot(x0, y0), np.hypot(x0, y1)), np.maximum(np.hypot(x1, y0), np.hypot(x1, y1)))
     above = rmin < 1e-6                                  # the viewpoint is above or below it: all azimuths
     with np.errstate(divide="ignore", invalid="ignore"):
         tan_hi = np.where(above, np.where(z1 > 0, np.inf, z1 / rmax), z1 / np.where(z1 > 0, rmin, rmax))
@@ -307,13 +302,7 @@ def sensor_rects(prims, viewpoint, rows: int = SENSOR_ROWS, cols: int = SENSOR_C
         r0 = np.where(np.isfinite(tan_hi), np.clip(np.floor((t0 - tan_hi) / step), 0, rows), 0)
         r1 = np.where(np.isfinite(tan_lo), np.clip(np.ceil((t0 - tan_lo) / step) + 1, 0, rows), rows)
     live = keep & (rmin <= SENSOR_RANGE) & (r1 > r0)
-    spans = column_spans_many(x0, x1, y0, y1, cols)                                  # (P, 2) c0, c1
-    out: list[list[tuple[int, int, int, int]]] = [[] for _ in range(P)]
-    c0s, c1s = spans[:, 0].tolist(), spans[:, 1].tolist()
-    r0s, r1s, ab = r0.astype(np.int64).tolist(), r1.astype(np.int64).tolist(), above.tolist()
-    for n in np.flatnonzero(live).tolist():
-        out[n] = [(r0s[n], r1s[n], 0, cols)] if ab[n] else wrap_span(r0s[n], r1s[n], c0s[n], c1s[n], cols)
-    return out
+    return panorama_rects(x0, x1, y0, y1, r0.astype(np.int64), r1.astype(np.int64), live, above, cols)
 
 
 def reaches_volume(prims, dims=FULL_DIMS, size=FULL_VOXEL_SIZE, origin=VOXEL_ORIGIN) -> np.ndarray:
