@@ -237,13 +237,15 @@ def _phase(model, ds, data: Data, cfg, *, setting, stage, steps, out_dir, name, 
 
 def _evaluate(model, data: Data, cfg, work_dir, *, device, official: bool, mode: str = "pred") -> dict:
     """Lite-grid metrics, official-grid metrics and depth AbsRel of ``model`` in a fusion mode."""
-    from .inference import evaluate_model, fusion_mode, official_scores
+    from .inference import evaluate_both, evaluate_model, fusion_mode
 
     t0 = time.perf_counter()
     ctx = fusion_mode(model, mode) if mode != "pred" else contextlib.nullcontext()
     with ctx:
-        lite = evaluate_model(model, data.ssc_val, data.collate, cfg, device=device)
-        off = official_scores(model, data.ssc_val, data.collate, cfg, work_dir, device=device) if official else None
+        if official:                          # one forward a frame for both grids
+            lite, off = evaluate_both(model, data.ssc_val, data.collate, cfg, work_dir, device=device)
+        else:
+            lite, off = evaluate_model(model, data.ssc_val, data.collate, cfg, device=device), None
     return {"metrics": lite, "official": off, "eval_seconds": round(time.perf_counter() - t0, 1)}
 
 

@@ -35,8 +35,28 @@ def predict_batch(model, batch: dict, bf16: bool | None = False) -> dict:
     model.eval()
     with autocast(batch["img"].device, bf16):
         out = model(batch, stage=3)
-    out["pred"] = out["ssc_logits"].argmax(dim=1)
+    out["pred"] = class_argmax(out["ssc_logits"])
     return out
+
+
+def class_argmax(logits: torch.Tensor) -> torch.Tensor:
+    """``logits.argmax(dim=1)``: (B, K, ...) -> (B, ...) int64, the first largest of the K
+    class scores of every voxel; the same indices, ties and NaN included.
+
+    On CPU it is one pass per class with a running maximum (``x_k > best`` keeps the first
+    of equal scores, as argmax does), because PyTorch's CPU argmax over a non-innermost axis
+    took 58-92 ms on the lite logits (1, 20, 128, 128, 16) against 24 ms for the passes (AMD
+    EPYC, one thread; a lite forward is about 130 ms). With a NaN (which argmax takes as the
+    largest) or on another device it is ``argmax`` itself."""
+    if logits.dim() < 2 or logits.device.type != "cpu" or logits.shape[1] < 2 or torch.isnan(logits).any():
+        return logits.argmax(dim=1)
+    best = logits[:, 0].clone()                                                  # (B, ...)
+    idx = torch.zeros(best.shape, dtype=torch.long)
+    for k in range(1, logits.shape[1]):
+        xk = logits[:, k]                                                        # (B, ...) view
+        idx.masked_fill_(xk > best, k)
+        torch.maximum(best, xk, out=best)
+    return idx
 
 
 @contextlib.contextmanager
@@ -65,11 +85,13 @@ def iterate(dataset, collate, batch_size: int = 1):
 
 @torch.no_grad()
 def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progress: bool = False,
-                   with_detection: bool = True) -> dict:
+                   with_detection: bool = True, tree_root=None) -> dict:
     """SSC metrics on the preset grid (whole volume and camera FoV) and detection AP.
 
     Returns ``{"all": metrics, "fov": metrics, "n_frames": n, "detection": AP dict or None}``
-    with the fields of ``evaluation.SSCMetrics.compute`` (percent).
+    with the fields of ``evaluation.SSCMetrics.compute`` (percent). ``tree_root``: also
+    write every frame's prediction there, as ``write_prediction_tree`` does, from the same
+    forward (``evaluate_both``).
     """
     from tqdm.auto import tqdm
 
@@ -87,6 +109,8 @@ def evaluate_model(model, dataset, collate, cfg: Config, *, device="cpu", progre
         batch = move_batch(batch, torch.device(device))
         out = predict_batch(model, batch, bf16=cfg.train.bf16)
         pred = out["pred"].cpu().numpy()
+        if tree_root is not None:
+            write_batch_predictions(pred, batch, cfg, tree_root)
         target = batch["target"].cpu().numpy()
         fov = batch["fov_mask_out"].cpu().numpy()
         for b in range(pred.shape[0]):
@@ -108,19 +132,27 @@ def write_prediction_tree(model, dataset, collate, cfg: Config, out_root, *, dev
     """Predict every frame of ``dataset`` and write ``out_root/sequences/SS/predictions/NNNNNN.label``."""
     from tqdm.auto import tqdm
 
-    from .evaluation import upsample_labels
-    from .prediction_tree import write_prediction
     from .runtime import move_batch
 
     n = 0
     for batch in tqdm(iterate(dataset, collate), total=len(dataset), desc="predict", disable=not progress):
         batch = move_batch(batch, torch.device(device))
-        pred = predict_batch(model, batch, bf16=cfg.train.bf16)["pred"].cpu().numpy().astype(np.uint8)
-        for b, meta in enumerate(batch["meta"]):
-            full = upsample_labels(pred[b], cfg.grid.scale)
-            write_prediction(Path(out_root), meta["sequence"], meta["frame"], full)
-            n += 1
+        n += write_batch_predictions(predict_batch(model, batch, bf16=cfg.train.bf16)["pred"].cpu().numpy(),
+                                     batch, cfg, out_root)
     return n
+
+
+def write_batch_predictions(pred: np.ndarray, batch: dict, cfg: Config, out_root) -> int:
+    """pred (B, X, Y, Z) learning ids on the preset grid -> one
+    ``out_root/sequences/SS/predictions/NNNNNN.label`` per frame of ``batch["meta"]``,
+    upsampled to 256 x 256 x 32 by nearest neighbour. Returns the number written."""
+    from .evaluation import upsample_labels
+    from .prediction_tree import write_prediction
+
+    pred = pred.astype(np.uint8)
+    for b, meta in enumerate(batch["meta"]):
+        write_prediction(Path(out_root), meta["sequence"], meta["frame"], upsample_labels(pred[b], cfg.grid.scale))
+    return len(batch["meta"])
 
 
 @torch.no_grad()
@@ -213,19 +245,43 @@ def official_scores(model, dataset, collate, cfg: Config, work_dir, *, device="c
     (``write_prediction_tree``, under ``work_dir/pred``) read back by
     ``prediction_tree.evaluate_tree`` against the labels on disk. The tree (4 MiB a frame) is
     deleted afterwards unless ``keep``. Returns evaluate_tree's dict (+ "grid")."""
+    def write(pred_root):
+        write_prediction_tree(model, dataset, collate, cfg, pred_root, device=device, progress=progress)
+
+    return _scored_tree(dataset, work_dir, write, keep, "official_scores")[1]
+
+
+def evaluate_both(model, dataset, collate, cfg: Config, work_dir, *, device="cpu", keep: bool = False,
+                  with_detection: bool = True) -> tuple[dict, dict]:
+    """(``evaluate_model``, ``official_scores``) of ``dataset`` from one forward per frame:
+    each prediction is scored on the preset grid and written to the tree that
+    ``prediction_tree.evaluate_tree`` then scores at 256 x 256 x 32. The figures are those of
+    the two calls (the eval-mode forward is deterministic; tests/test_experiments.py checks
+    them equal); it saves the second pass over the frames, about 5 s of 16 lite frames here."""
+    def write(pred_root):
+        return evaluate_model(model, dataset, collate, cfg, device=device, with_detection=with_detection,
+                              tree_root=pred_root)
+
+    return _scored_tree(dataset, work_dir, write, keep, "evaluate_both")
+
+
+def _scored_tree(dataset, work_dir, write, keep: bool, who: str) -> tuple:
+    """``write(work_dir / "pred")`` into an emptied tree, then ``evaluate_tree`` against the
+    dataset's own labels; the tree is deleted afterwards unless ``keep``. Returns (what
+    write returned, evaluate_tree's dict + "grid")."""
     from .prediction_tree import evaluate_tree
 
     root = getattr(dataset, "root", None)
     if root is None or not hasattr(dataset, "frames"):
-        raise ValueError("official_scores needs an on-disk SemanticKITTIDataset (its root holds the labels)")
+        raise ValueError(f"{who} needs an on-disk SemanticKITTIDataset (its root holds the labels)")
     pred_root = Path(work_dir) / "pred"
     if pred_root.exists():
         shutil.rmtree(pred_root)
     try:
-        write_prediction_tree(model, dataset, collate, cfg, pred_root, device=device, progress=progress)
+        written = write(pred_root)
         res = evaluate_tree(pred_root, root, sequences=sorted({s for s, _ in dataset.frames}))
     finally:
         if not keep and pred_root.exists():
             shutil.rmtree(pred_root)
     res["grid"] = "256x256x32 (0.2 m), predict -> evaluate"
-    return res
+    return written, res

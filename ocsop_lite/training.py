@@ -255,8 +255,15 @@ class StageResult:
 
 def optimiser(cfg: Config, params) -> torch.optim.AdamW:
     """The training optimiser: AdamW at ``cfg.train.lr`` and ``cfg.train.weight_decay`` (the
-    benchmarks build the same one)."""
-    return torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    benchmarks build the same one).
+
+    ``foreach=True`` (our choice; on CPU tensors PyTorch's default is the per-parameter loop):
+    the same element-wise arithmetic in the same order, applied to lists of tensors, so the
+    weights are bit for bit those of the loop (tests/test_training.py checks it) while a lite
+    step of the optimiser takes 7 ms instead of 19 (AMD EPYC, one thread, setting I's 268
+    parameter tensors; docs/benchmarks.md). ``fused=True`` would take 2 ms but rounds
+    differently (2e-8 after 23 steps), so every stored training output would change."""
+    return torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, foreach=True)
 
 
 def train_stage(model, dataset, collate, cfg: Config, *, setting: str, stage: int, steps: int,

@@ -331,3 +331,28 @@ def test_jsonable_nan_is_null():
 
     out = json.dumps(ev.to_jsonable({"a": NAN, "b": [np.float32(1.5), np.int64(2)]}), allow_nan=False)
     assert out == '{"a": null, "b": [1.5, 2]}'
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_class_argmax_equals_torch_argmax(seed):
+    """inference.class_argmax (a running maximum over the classes) against torch.argmax(1)
+    on random shapes and dtypes: continuous scores, integer scores (many ties: the first
+    largest wins), infinities, a NaN (argmax takes it as the largest), one class."""
+    import torch
+
+    from ocsop_lite.inference import class_argmax
+
+    g = torch.Generator().manual_seed(seed)
+    B, K = 1 + seed % 2, (20, 3, 7, 1, 20, 5)[seed]
+    shape = (B, K) + tuple(int(s) for s in torch.randint(1, 9, (3,), generator=g))
+    cont = torch.randn(shape, generator=g)
+    ties = torch.randint(0, 3, shape, generator=g).float()
+    infs = ties.clone()
+    infs[torch.rand(shape, generator=g) < 0.2] = float("inf")
+    infs[torch.rand(shape, generator=g) < 0.2] = -float("inf")
+    nan = cont.clone()
+    nan.view(-1)[int(torch.randint(0, nan.numel(), (1,), generator=g))] = float("nan")
+    for x in (cont, ties, infs, nan, ties.bfloat16(), cont.double()):
+        got = class_argmax(x)
+        assert got.dtype == torch.long and got.shape == x.argmax(1).shape
+        assert torch.equal(got, x.argmax(1)), (seed, x.dtype)

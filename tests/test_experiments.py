@@ -165,6 +165,26 @@ def test_official_scores_equal_a_hand_scoring(tmp_path, data):
     assert res["fov"] is not None                                            # calib.txt is in the tree
 
 
+def test_evaluate_both_equals_the_two_passes(tmp_path, data):
+    """evaluate_both (one forward a frame, the tree written as it goes) gives exactly
+    evaluate_model's and official_scores' results, detection included, and removes its tree."""
+    import json
+
+    from ocsop_lite.evaluation import to_jsonable
+    from ocsop_lite.inference import evaluate_both, evaluate_model, official_scores
+    from ocsop_lite.model.ocsop import build_model
+
+    cfg = lite()
+    model = build_model(cfg, "I", seed=2).eval()
+    lite_a, off_a = evaluate_both(model, data.ssc_val, collate, cfg, tmp_path / "both")
+    assert not (tmp_path / "both" / "pred").exists()
+    lite_b = evaluate_model(model, data.ssc_val, collate, cfg)
+    off_b = official_scores(model, data.ssc_val, collate, cfg, tmp_path / "two")
+    assert lite_a["detection"] is not None
+    assert json.dumps(to_jsonable(lite_a), sort_keys=True) == json.dumps(to_jsonable(lite_b), sort_keys=True)
+    assert json.dumps(to_jsonable(off_a), sort_keys=True) == json.dumps(to_jsonable(off_b), sort_keys=True)
+
+
 def test_depth_absrel_matches_a_hand_loop(data):
     from ocsop_lite.inference import depth_absrel
     from ocsop_lite.model.lifting import depth_bin_centres

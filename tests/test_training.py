@@ -331,3 +331,35 @@ def test_lr_schedule_warms_up_and_decays():
     assert rates[-1] < 0.01 * cfg.train.lr
     const = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, schedule="constant"))
     assert {lr_at(i, 100, const) for i in range(100)} == {cfg.train.lr}
+
+
+def test_optimiser_equals_the_per_parameter_adamw_bit_for_bit():
+    """training.optimiser runs AdamW over lists of tensors (foreach); the weights after steps
+    with changing learning rates, gradients of every scale and some parameters without a
+    gradient equal those of PyTorch's per-parameter loop (foreach=False) bit for bit."""
+    from ocsop_lite.training import lr_at, optimiser
+
+    cfg = lite((12, 0, 0))
+    torch.manual_seed(3)
+    a = build_model(cfg, "I")
+    b = build_model(cfg, "I")
+    b.load_state_dict(a.state_dict())
+    pa, pb = list(a.parameters()), list(b.parameters())
+    oa = optimiser(cfg, pa)
+    ob = torch.optim.AdamW(pb, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, foreach=False)
+    assert oa.param_groups[0]["foreach"] is True
+    g = torch.Generator().manual_seed(5)
+    for step in range(12):
+        for i, (x, y) in enumerate(zip(pa, pb)):
+            if (i + step) % 7 == 0:                                   # no gradient this step
+                x.grad = y.grad = None
+                continue
+            grad = torch.randn(x.shape, generator=g) * 10.0 ** float(torch.randint(-6, 3, (1,), generator=g))
+            x.grad, y.grad = grad.clone(), grad.clone()
+        for o in (oa, ob):
+            for group in o.param_groups:
+                group["lr"] = lr_at(step, 12, cfg)
+        oa.step()
+        ob.step()
+    assert all(torch.equal(x, y) for x, y in zip(pa, pb))
+    assert not all(torch.equal(x, y) for x, y in zip(pa, build_model(cfg, "I").parameters()))
