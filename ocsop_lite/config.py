@@ -159,6 +159,7 @@ class UNetConfig:
     head_dilations: tuple[int, ...] = (1, 2, 3)     # MonoScene's ASPP-like completion head
     head_channels: int = 0           # completion-head width; 0 = channels[0] // 2 (MonoScene's rule)
     head_branch_convs: int = 2       # dilated convs per head branch (MonoScene 2; 1 = plain ASPP)
+    head_conv0: bool = True          # MonoScene's 3x3x3 conv before the branches (False: the branches read the U-Net's features)
     # output grid finer than the lifting grid: "shuffle" = sub-voxel head on the lifting grid
     # (1x1x1 conv to 20 r^3 channels + 3D pixel shuffle), "transpose" = MonoScene's extra
     # ConvTranspose3d and the whole head on the output grid

@@ -200,10 +200,16 @@ def test_subvoxel_head_starts_as_nearest_upsampling_of_an_ordinary_head():
 
 def test_segmentation_head_receptive_field_uses_dilations():
     """A voxel's logits depend on inputs up to 1 + 2 * 3 voxels away (conv0 + two 3-dilated
-    convs), 1 + 3 with one conv per branch."""
+    convs), 1 + 3 with one conv per branch (also with the 3-dilated branch alone), 3 without conv0."""
     torch.manual_seed(0)
-    for branch_convs, reach in ((2, 7), (1, 4)):
-        head = SegmentationHead(4, 4, 3, (1, 2, 3), branch_convs=branch_convs).eval()
+    for branch_convs, dilations, conv0, reach in ((2, (1, 2, 3), True, 7), (1, (1, 2, 3), True, 4),
+                                                  (1, (3,), True, 4), (1, (3,), False, 3)):
+        head = SegmentationHead(4, 4, 3, dilations, branch_convs=branch_convs, conv0=conv0).eval()
+        assert (head.conv0 is None) == (not conv0)
+        with torch.no_grad():                                        # the last ReLU open everywhere
+            for m in head.modules():
+                if isinstance(m, torch.nn.BatchNorm3d):
+                    m.bias.fill_(10.0)
         x = torch.zeros(1, 4, 17, 17, 17, requires_grad=True)
         head(x)[0, :, 8, 8, 8].sum().backward()
         reached = (x.grad[0].abs().sum(0) > 0).nonzero()
@@ -211,6 +217,7 @@ def test_segmentation_head_receptive_field_uses_dilations():
 
 
 def test_receptive_field_measured_equals_the_formula_and_lite_keeps_the_latents():
+    torch.manual_seed(0)                # the weights, whatever the tests before drew
     mono = receptive_field(UNet3D(channels=(8, 16, 24)))
     # MonoScene: Process(1, 2, 3) + stride-2 block at two levels: 1 + 2 (1 + 2 + 3 + 1) (1 + 2)
     assert mono["latent"] == 1 + 2 * (1 + 2 + 3 + 1) * (1 + 2) == 43
@@ -229,6 +236,8 @@ def test_bad_arguments():
         UNet3D(up_factor=2, head_upsample="nearest")
     with pytest.raises(ValueError, match="branch_convs"):
         SegmentationHead(4, 4, 3, branch_convs=3)
+    with pytest.raises(ValueError, match="cin .8. must equal planes .4."):
+        SegmentationHead(8, 4, 3, conv0=False)
 
 
 def test_full_preset_builds_and_runs_on_cpu():

@@ -369,7 +369,7 @@ def build_model(cfg: Config, setting: str = "III", seed: int | None = None, *, d
         "unet": lambda: UNet3D(channels=u.channels, num_classes=20, up_factor=up_factor, head_channels=u.head_channels,
                                head_dilations=u.head_dilations, head_branch_convs=u.head_branch_convs,
                                head_upsample=u.head_upsample, process_dilations=u.process_dilations,
-                               reduction=u.reduction, inner_min=u.inner_min),
+                               reduction=u.reduction, inner_min=u.inner_min, head_conv0=u.head_conv0),
         "detector": (lambda: build_detector(cfg, setting)) if spec.detection and detector is None else None,
         "fusion": (lambda: build_fusion(cfg, setting)) if spec.detection and fusion is None else None,
     }

@@ -289,19 +289,22 @@ class SegmentationHead(nn.Module):
     BN(conv_d(ReLU(BN(conv_d(x))))), residual, ReLU, 1x1x1 conv to classes.
 
     ``branch_convs`` = 1 keeps one dilated conv per branch, BN(conv_d(x)) (the plain ASPP
-    of DeepLab; MonoScene: 2). ``up`` = r > 1: the sub-voxel head, the 1x1x1 conv gives
+    of DeepLab; MonoScene: 2). ``conv0`` = False leaves conv0 out (the branches and the
+    residual read the input itself; cin must equal planes). ``up`` = r > 1: the sub-voxel head, the 1x1x1 conv gives
     num_classes r^3 channels and ``pixel_shuffle_3d`` turns them into num_classes on the
     r-times finer grid (computed by ``subvoxel_logits``; module docstring); ICNR
     initialisation (all r^3 sub-voxels of a class start equal).
     """
 
     def __init__(self, cin: int, planes: int, num_classes: int, dilations: Sequence[int] = (1, 2, 3), up: int = 1,
-                 branch_convs: int = 2):
+                 branch_convs: int = 2, conv0: bool = True):
         super().__init__()
         if branch_convs not in (1, 2):
             raise ValueError(f"branch_convs must be 1 or 2, got {branch_convs}")
+        if not conv0 and cin != planes:
+            raise ValueError(f"a head without conv0 reads its input directly: cin ({cin}) must equal planes ({planes})")
         self.up = int(up)
-        self.conv0 = nn.Conv3d(cin, planes, 3, padding=1)
+        self.conv0 = nn.Conv3d(cin, planes, 3, padding=1) if conv0 else None
 
         def branch(d):
             conv = lambda: nn.Conv3d(planes, planes, 3, padding=d, dilation=d, bias=False)   # noqa: E731
@@ -319,7 +322,8 @@ class SegmentationHead(nn.Module):
                 self.classify.bias.copy_(ref.bias.repeat_interleave(self.up ** 3))
 
     def forward(self, x):
-        x = F.relu(self.conv0(x))
+        if self.conv0 is not None:
+            x = F.relu(self.conv0(x))
         y = sum(branch(x) for branch in self.branches)
         h = F.relu(y + x)                                           # (B, P, X, Y, Z)
         if self.up == 1:
@@ -339,7 +343,8 @@ class UNet3D(nn.Module):
     def __init__(self, *, channels: Sequence[int] = (16, 32, 48), num_classes: int = 20, up_factor: int = 1,
                  head_channels: int = 0, head_dilations: Sequence[int] = (1, 2, 3),
                  process_dilations: Sequence[Sequence[int]] = ((1, 2, 3), (1, 2, 3)), reduction: int = 4,
-                 head_upsample: str = "shuffle", head_branch_convs: int = 2, inner_min: int = 4):
+                 head_upsample: str = "shuffle", head_branch_convs: int = 2, inner_min: int = 4,
+                 head_conv0: bool = True):
         super().__init__()
         c0, c1, c2 = channels
         if up_factor not in (1, 2):
@@ -365,7 +370,7 @@ class UNet3D(nn.Module):
             head_up = up_factor
         planes = head_channels or max(4, c0 // 2)
         self.head = SegmentationHead(head_in, planes, num_classes, head_dilations, up=head_up,
-                                     branch_convs=head_branch_convs)
+                                     branch_convs=head_branch_convs, conv0=head_conv0)
 
     # ------------------------------------------------------------------ levels
     def level_channels(self, level: int) -> int:
