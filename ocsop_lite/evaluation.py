@@ -206,7 +206,7 @@ class SSCMetrics:
 def upsample_labels(pred, factor: int) -> np.ndarray:
     """Nearest-neighbour upsampling of a label volume (X, Y, Z) -> (X*f, Y*f, Z*f).
 
-    Used to write lite predictions (64 x 64 x 8) on the benchmark's 256 x 256 x 32 grid:
+    Used to write lite predictions (128 x 128 x 16) on the benchmark's 256 x 256 x 32 grid:
     every fine voxel takes its coarse voxel's label (coarse voxel i covers fine voxels
     i*f .. i*f + f - 1 on each axis, as ``geometry.downsample_labels`` groups them).
     """

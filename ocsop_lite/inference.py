@@ -1,15 +1,17 @@
 """Running a trained model: predictions, in-memory evaluation, the benchmark's prediction tree.
 
-The model predicts on the preset's output grid (lite 64x64x8). For the official tree the
-labels are upsampled to 256x256x32 by nearest neighbour (each lite voxel becomes a 4x4x4
+The model predicts on the preset's output grid (lite 128x128x16). For the official tree the
+labels are upsampled to 256x256x32 by nearest neighbour (each lite voxel becomes a 2x2x2
 block), mapped to raw ids with learning_map_inv and written as uint16, one file a frame.
 
 Two grids, never mixed in one figure:
-  * ``evaluate_model``: the preset's grid (lite 64 x 64 x 8 of 0.8 m), against labels
+  * ``evaluate_model``: the preset's grid (lite 128 x 128 x 16 of 0.4 m), against labels
     downsampled by MonoScene's majority rule: what the model was trained on;
   * ``official_scores``: the 256 x 256 x 32 grid of 0.2 m, the way a user scores a
     submission: ``write_prediction_tree`` then ``prediction_tree.evaluate_tree`` against the
     full-resolution labels on disk. Only these stand beside the paper's numbers.
+    ``evaluate_both`` gives the two from one forward a frame (what the demo and the
+    ablation call).
 The link-by-link diagnostics: ``evaluate_detection`` (the detector as a stage-2 forward
 leaves it), ``depth_absrel`` (the depth the lifting reads), ``fusion_mode`` (fusion on,
 bypassed, or fed ground-truth boxes).

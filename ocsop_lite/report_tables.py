@@ -14,8 +14,8 @@ background), IoU and mIoU. We add mIoU_obj and mIoU_bg rows (the paper quotes th
 text only) and, when a setting holds several runs (seeds), print mean +- sample std
 (ddof = 1), which the paper does not report.
 
-Every table names its grid (``grid=``): the lite preset's output grid (64 x 64 x 8 of
-0.8 m, against labels downsampled by the majority rule) and the official 256 x 256 x 32
+Every table names its grid (``grid=``): the lite preset's output grid (128 x 128 x 16 of
+0.4 m, against labels downsampled by the majority rule) and the official 256 x 256 x 32
 grid (predict -> evaluate, as a submission) give very different numbers for the same
 model; the paper's columns belong beside the official ones only.
 

@@ -57,6 +57,13 @@ def test_json_has_the_documented_keys(quick_json):
     assert r["object_branch"]["fusion_concat_ms"] > 0 and set(r["object_branch"]["head_nms_fusion_ms"]) == {"I", "II"}
     assert set(r["forward_total_breakdown_ms"]) == set(bench.STAGES)
     assert r["model_forward_ms"] > 0
+    # the compute floor is the counted FLOPs over this run's conv3d ceiling
+    cf, ceil = r["compute_floor"], r["machine"]["conv3d_gflops"]
+    assert cf["forward_gflop"] == pytest.approx(r["gflops"]["count"]["total"], rel=1e-9)
+    assert cf["stage3_step_gflop"] > 2 * cf["forward_gflop"]                 # the backward costs about two forwards
+    assert cf["forward_ms"] == pytest.approx(cf["forward_gflop"] / ceil * 1e3, rel=1e-9)
+    assert cf["stage3_step_ms"] == pytest.approx(cf["stage3_step_gflop"] / ceil * 1e3, rel=1e-9)
+    assert cf["ceiling_share_needed"]["issue13_train_step"] == pytest.approx(cf["stage3_step_ms"] / 125, rel=1e-9)
 
 
 def test_checks_inside_the_run_agree(quick_json):

@@ -41,6 +41,11 @@ What is measured, all in the same process and run (so ratios compare like with l
   copy bandwidth); "bytes" sums the sizes of the inputs and outputs of every aten op the
   stage dispatches (views excluded), i.e. traffic with no cache reuse: an upper bound on
   what must move, so the floor is generous to memory-bound stages.
+* ``compute_floor``: what the model's FLOPs alone cost at the run's conv3d ceiling: the
+  whole forward (``gflops.count.total``) and one stage-3 step (forward + backward, counted
+  on one more step after the timed ones) divided by the ceiling, and the share of the
+  ceiling issue 13's 40 ms forward / 125 ms step targets need for these FLOPs
+  (``ceiling_share_needed``; above 1, only a model with fewer FLOPs can meet them).
 * ``ratios.speedup``: the package's vectorised paths against its slow references and the
   obvious alternatives, same inputs, same run: soft lifting (gather) vs the scatter loop,
   deformable attention vs its loop reference, rotated IoU vs shapely (pair loop, and

@@ -23,7 +23,7 @@ from ..threads import choose_threads, tune_allocator
 from .measure import (count_flops, count_work, cpu_name, machine_ceilings, peak_mem, process_peak_rss_mb,
                       profile_top, set_default_warmup, time_ms)
 from .references import nms_python_loop, shapely_iou, shapely_iou_vectorised
-from .tables import target_verdicts
+from .tables import TARGETS, target_verdicts
 from .workload import STAGES, Workload, random_boxes
 
 
@@ -89,6 +89,7 @@ def training_section(w: Workload, inputs: dict, reps: int, autocast, heavy: bool
     from ..training import configure_stage, optimiser, stage_loss
 
     cfg, m, b, dev = w.cfg, w.model, w.batch, w.device
+    step_flops = None
     e = cfg.edd
     o_edd, o_unet, o_det, o_fus = (optimiser(cfg, part.parameters()) for part in (m.edd, m.unet, m.detector, m.fusion))
 
@@ -143,12 +144,30 @@ def training_section(w: Workload, inputs: dict, reps: int, autocast, heavy: bool
                     else:
                         stages[f"stage{stage}"] = time_ms(fn, device=dev, reps=reps)["median"]
                         mem[f"stage{stage}"] = peak_mem(fn, dev)
+                        if stage == 3:                             # one more step, counted (not timed)
+                            step_flops = count_flops(fn)
     finally:
         m.requires_grad_(True)
         m.eval()
     train["total"] = stages["stage3"]
     stages["sum_of_stages"] = stages["stage1"] + stages["stage2"] + stages["stage3"]
-    return {"train": train, "stages": stages, "mem": mem}
+    return {"train": train, "stages": stages, "mem": mem, "stage3_flops": step_flops}
+
+
+def compute_floor(forward_flops: float, step_flops: float | None, conv3d_gflops: float, targets: dict) -> dict:
+    """What the model's FLOPs alone cost at this run's conv3d ceiling: the whole forward and a
+    stage-3 step (forward + backward as FlopCounterMode counts them: matmuls and convolutions)
+    divided by the ceiling, and the share of the ceiling that issue 13's forward / step
+    targets need for these FLOPs (above 1: not reachable by kernels alone, only with fewer
+    FLOPs)."""
+    ceil = conv3d_gflops * 1e9
+    fwd_ms = forward_flops / ceil * 1e3
+    step_ms = step_flops / ceil * 1e3 if step_flops else None
+    return {"forward_gflop": forward_flops / 1e9, "stage3_step_gflop": step_flops / 1e9 if step_flops else None,
+            "forward_ms": fwd_ms, "stage3_step_ms": step_ms,
+            "ceiling_share_needed": {
+                "issue13_forward": fwd_ms / targets["issue13_forward_total_ms"],
+                "issue13_train_step": step_ms / targets["issue13_train_step_total_ms"] if step_ms else None}}
 
 
 def model_forward(w: Workload, reps: int) -> tuple[float, int]:
@@ -469,6 +488,7 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
     log("training steps")
     tr = training_section(w, inputs, reps, autocast, heavy=heavy)
     train, mem_train = tr["train"], tr["mem"]
+    step_flops = tr["stage3_flops"]
     res["train_step_ms"], res["train_stage_ms"] = train, tr["stages"]
     res["samples_per_s"] = {k: 1e3 / v for k, v in {**train, **{k: v for k, v in tr["stages"].items()
                                                                  if k != "sum_of_stages"}}.items()}
@@ -485,6 +505,7 @@ def run_benchmark(*, preset: str = "lite", device: str = "cpu", quick: bool = Fa
     res["floor_ms"] = floors
     res["ratios"] = {"to_floor": {k: forward[k] / floors[k] if floors[k] > 0 else None for k in forward},
                      "unet_fraction_of_conv3d_ceiling": res["gflops"]["achieved"]["unet"] / m["conv3d_gflops"]}
+    res["compute_floor"] = compute_floor(flops["total"], step_flops, m["conv3d_gflops"], TARGETS)
     log("references")
     speed, ref_times, checks = reference_section(w, quick, reps, notes)
     res["ratios"]["speedup"], res["reference_ms"], res["checks"] = speed, ref_times, checks

@@ -95,12 +95,27 @@ def summary_lines(res: dict) -> list[str]:
         lines.append(f"full preset forward: {fu['forward_ms'] / 1e3:.1f} s, peak {fu['peak_mb']:.0f} MB"
                      + (f"; stage-3 training step {fu['train_step_stage3_ms'] / 1e3:.1f} s, peak "
                         f"{fu['train_step_stage3_peak_mb']:.0f} MB" if fu.get("train_step_stage3_ms") else ""))
+    lines += floor_lines(res)
     for tg in res["targets"]:
         state = "n/a" if tg["met"] is None else ("met" if tg["met"] else f"MISSED x{tg['missed_by_factor']}")
         val = "-" if tg["measured"] is None else f"{tg['measured']:.3g}"
         lines.append(f"target {tg['name']}: {val} vs {tg['target']:g} -> {state}")
     lines += [f"note: {n}" for n in res["notes"]]
     return lines
+
+
+def floor_lines(res: dict) -> list[str]:
+    """The compute floor of the model's FLOPs at this run's conv3d ceiling (``compute_floor``)."""
+    cf = res.get("compute_floor")
+    if not cf:
+        return []
+    need = cf["ceiling_share_needed"]
+    step = (f", stage-3 step {cf['stage3_step_gflop']:.2f} GFLOP -> {cf['stage3_step_ms']:.0f} ms"
+            if cf.get("stage3_step_ms") else "")
+    needs = (f"issue 13's forward target needs {100 * need['issue13_forward']:.0f} % of the ceiling"
+             + (f", its step target {100 * need['issue13_train_step']:.0f} %" if need.get("issue13_train_step") else ""))
+    return [f"compute floor at this run's conv3d ceiling: forward {cf['forward_gflop']:.2f} GFLOP -> "
+            f"{cf['forward_ms']:.0f} ms{step}; {needs} for these FLOPs"]
 
 
 def _branch_lines(res: dict) -> list[str]:
