@@ -314,6 +314,19 @@ def ablation_markdown(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def arm_time_rows(records: dict) -> list[str]:
+    """The report's table of what each arm trained: its phases (steps) and training seconds.
+    An arm's ``train_seconds`` when it has one, else the sum of its phases' seconds (the shared
+    stage 1's record has only its phase); evaluation-only arms (the diagnostics) train 0 s."""
+    lines = ["| arm | phases (steps) | training time (s) |", "| --- | --- | ---: |"]
+    for a, r in records.items():
+        phases = r.get("phases", {})
+        ph = ", ".join(f"{k} {v['steps']}" for k, v in phases.items()) or "evaluation only"
+        secs = r.get("train_seconds", sum(v["seconds"] for v in phases.values()))
+        lines.append(f"| {a} | {ph} | {secs:.0f} |")
+    return lines
+
+
 def write_report(out_dir, records: dict, cfg, *, data_info: dict, figures: list[str], timings: dict,
                  steps: dict | None = None) -> None:
     """``report.md`` of the demo: what ran, the verdict on the paper's claim, the tables of
@@ -334,10 +347,7 @@ def write_report(out_dir, records: dict, cfg, *, data_info: dict, figures: list[
               "Protocol (experiments.py): stage 1 trained once; every arm branches from it. "
               f"Steps: {json.dumps({k: v for k, v in (steps or {}).items() if k in records}) or '-'}. "
               f"Learning rate: {LR_RULE}.", ""]
-    lines += ["| arm | phases (steps) | training time (s) |", "| --- | --- | ---: |"]
-    for a, r in records.items():
-        ph = ", ".join(f"{k} {v['steps']}" for k, v in r.get("phases", {}).items()) or "evaluation only"
-        lines.append(f"| {a} | {ph} | {r.get('train_seconds', 0):.0f} |")
+    lines += arm_time_rows(records)
     lines += ["", f"Timings (s): {json.dumps(timings)}", ""]
     if "I" in flat:
         lines += ["## The paper's claim on this data", ""]

@@ -302,6 +302,17 @@ def test_demo_runs_the_protocol_and_reports_both_grids(tmp_path):
         assert (tmp_path / "demo" / f).exists(), f
 
 
+def test_report_arm_table_counts_stage_1s_own_seconds():
+    from ocsop_lite.report import arm_time_rows
+
+    records = {"stage1": {"phases": {"stage1": {"steps": 200, "seconds": 93.9}}},
+               "I": {"phases": {"stage2": {"steps": 500, "seconds": 84.0}, "stage3": {"steps": 200, "seconds": 111.0}},
+                     "train_seconds": 195.0},
+               "I (no fusion)": {"phases": {}, "train_seconds": 0.0}}
+    assert arm_time_rows(records)[2:] == ["| stage1 | stage1 200 | 94 |", "| I | stage2 500, stage3 200 | 195 |",
+                                          "| I (no fusion) | evaluation only | 0 |"]
+
+
 def test_ablation_cli_records_the_command(tmp_path):
     out = tmp_path / "abl"
     r = subprocess.run([sys.executable, "-m", "ocsop_lite", "ablation", "--data", str(SAMPLES), "--out", str(out),
