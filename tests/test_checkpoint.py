@@ -127,11 +127,35 @@ def test_shipped_checkpoints_are_safe_and_hold_no_machine_path(name):
     path = REPO / "data_samples" / name
     ck = load_checkpoint(path)                       # weights_only=True
     assert ck["format"] == FORMAT
-    raw = path.read_bytes()
-    for needle in (b"/tmp/", b"/work/", b"/home/", b"/root/", b"C:\\"):
-        assert needle not in raw, f"{name} holds a machine path ({needle!r})"
+    assert not _machine_paths(path), f"{name} holds a machine path: {_machine_paths(path)}"
     with pytest.raises(pickle.UnpicklingError):      # sanity: the refusing loader is really strict
         torch.load(_evil_bytes(), weights_only=True)
+
+
+PATH_NEEDLES = (b"/tmp/", b"/work/", b"/home/", b"/root/", b"/Users/", b"C:\\")
+
+
+def _machine_paths(path) -> list:
+    """The machine-path needles found in a torch checkpoint's zip: in its member names and in every
+    member but the tensor storages (``archive/data/N``), whose raw float bytes are random data that
+    spell "C:\\" or "/tmp/" by chance (one shipped file's did)."""
+    import zipfile
+
+    hits = []
+    with zipfile.ZipFile(path) as z:
+        for n in z.namelist():
+            if any(k in n.encode() for k in PATH_NEEDLES):
+                hits.append(n)
+            if n.split("/")[-2:-1] == ["data"] and n.split("/")[-1].isdigit():
+                continue                                    # a tensor's storage: numbers, not text
+            hits += [f"{n}: {k!r}" for k in PATH_NEEDLES if k in z.read(n)]
+    return hits
+
+
+def test_the_machine_path_check_finds_a_path_in_a_checkpoint(tmp_path):
+    torch.save({"model": {"w": torch.zeros(3)}, "note": "made in /home/someone/run"}, tmp_path / "a.pt")
+    torch.save({"model": {"w": torch.zeros(3)}, "note": "made here"}, tmp_path / "b.pt")
+    assert _machine_paths(tmp_path / "a.pt") and not _machine_paths(tmp_path / "b.pt")
 
 
 def _evil_bytes():
