@@ -28,10 +28,11 @@ The stored form (what ``normalise`` does to the executed notebook):
 We chose to work around a stall of nbclient 0.11 with ipywidgets (upstream: jupyter/nbclient
 issue 312, open): after a cell that opens widget comms, nbclient's wait for the cell's shell
 reply sometimes does not wake when the reply arrives and returns only at the cell's timeout.
-Measured here on a two-cell notebook (an ``interact``, then a ``print``) with a 15 s timeout:
-3 of 16 runs took 16.3 s instead of 1.5 s; with a 600 s timeout a notebook stalls 10 minutes.
-``SlicedWaitClient`` asks the shell channel in slices of 0.5 s up to the same deadline, which
-picks up the waiting reply (0 of 16 runs stalled).
+Measured here on a two-cell notebook (an ``interact``, then a ``print``), 1.2-1.7 s a run:
+with a 15 s cell timeout 3 of 16 runs took 16.3 s, with a 6 s timeout 1 of 20 took 7.3 s, and
+with a 600 s timeout a notebook stalls 10 minutes. ``SlicedWaitClient`` asks the shell channel
+in slices of 0.5 s up to the same deadline, which picks up the waiting reply: 0 of the same
+16 + 20 runs stalled (at most 2.0 s).
 """
 from __future__ import annotations
 
