@@ -251,8 +251,9 @@ class TrainConfig:
     stream_reuse: int = 1            # a streamed scene is used this many times (1: a new scene at every step)
     det_stream_reuse: int = 1        # the same for the detection stream (stage 2), whose steps cost less than a frame
     stream_edge_rays: bool = False   # supersampled streamed images (lite: 2 x 2 rays a pixel): also the renderer's edge rays (2x
-                                     # the camera's cost; True: the images of docs/ablation and of the checkpoints shipped before round 17;
-                                     # a stream rendered at 1 ray a pixel, full, always has them)
+                                     # the camera's cost; True: the images of docs/ablation/xeon_before_round15 and of
+                                     # the checkpoints shipped before round 17; a stream rendered at 1 ray a pixel,
+                                     # full, always has them)
     flip: float = 0.5                # probability of a left-right flip of a training frame (data/augment.py; MonoScene's 0.5)
 
 

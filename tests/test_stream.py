@@ -182,7 +182,7 @@ def test_edge_rays_switch_and_the_prefilter():
     blurred by a Gaussian of PREFILTER_SIGMA render pixels, then area-resized: recomputed here
     from ``frame.render_camera``, the blur makes a difference, and it moves nothing (a one-pixel
     shift of the image is farther from the edge-ray image than the image itself).
-    ``train.stream_edge_rays`` gives the edge-ray images byte for byte (docs/ablation's
+    ``train.stream_edge_rays`` gives the edge-ray images byte for byte (docs/ablation/xeon_before_round15's
     training images); at supersample 1 the edge rays are on whatever the switch says; the
     depth, target and boxes do not depend on it."""
     import cv2
@@ -415,7 +415,7 @@ def test_streaming_datasets_for_training():
 
 def test_lite_preset_streams_a_new_ssc_scene_every_step():
     # the demo's and the ablation's data since round 15: a new SSC scene every step, each
-    # detection scene twice; --set train.stream_reuse=2 gives docs/ablation's rule back
+    # detection scene twice; --set train.stream_reuse=2 gives docs/ablation/xeon_before_round15's rule back
     from ocsop_lite.experiments import training_sets
 
     ssc, det = training_sets(CFG, 3, None, None, stream=True)

@@ -22,7 +22,7 @@ from pathlib import Path
 from runs import by_seed, paired_by_seed, scores_and_detection, summary
 
 ROOT = Path(__file__).resolve().parents[2]
-shipped = json.load(open(ROOT / "docs" / "ablation" / "ablation.json"))
+shipped = json.load(open(ROOT / "docs" / "ablation" / "xeon_before_round15" / "ablation.json"))
 cut = sys.argv.index("--")
 old = [json.load(open(p)) for p in sys.argv[1:cut]]          # the lifting along the EDD, this machine
 new = [json.load(open(p)) for p in sys.argv[cut + 1:]]      # the lifting along the estimate

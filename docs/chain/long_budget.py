@@ -14,7 +14,7 @@ the mean exceeds its std and every seed has the same sign).
     python docs/chain/long_budget.py RUNL/seed0/ablation.json RUNL/seed1/ablation.json RUNL/seed2/ablation.json
 
 For scale, the shipped three-seed ablation (200 stage-3 steps, the Xeon) is quoted beside them
-from docs/ablation/ablation.json."""
+from docs/ablation/xeon_before_round15/ablation.json."""
 import json
 import sys
 from pathlib import Path
@@ -26,7 +26,7 @@ SHIPPED = "shipped ablation, seeds 0-2 (200 stage-3 steps, another machine)"
 docs = [json.load(open(p)) for p in sys.argv[1:]]          # one ablation.json per seed (or a merged one)
 if any(d["steps"] != docs[0]["steps"] for d in docs):
     sys.exit("long_budget.py: the ablation JSON files were run with different steps")
-shipped = json.load(open(ROOT / "docs" / "ablation" / "ablation.json"))
+shipped = json.load(open(ROOT / "docs" / "ablation" / "xeon_before_round15" / "ablation.json"))
 arms = ("I", "III (=SSC)", "I (no fusion)", "I (GT boxes)")
 recs = {a: by_seed(docs, a) for a in arms}
 fig = {a: {s: scores_and_detection(r) for s, r in recs[a].items()} for a in arms}

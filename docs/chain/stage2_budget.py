@@ -18,7 +18,7 @@ from runs import by_seed, summary
 from runs import paired as paired_figures
 
 ROOT = Path(__file__).resolve().parents[2]
-old = json.load(open(ROOT / "docs" / "ablation" / "ablation.json"))
+old = json.load(open(ROOT / "docs" / "ablation" / "xeon_before_round15" / "ablation.json"))
 new = [json.load(open(p)) for p in sys.argv[1:]]
 
 

@@ -6,7 +6,7 @@ steps, III (=total) continued for I's 900 steps after stage 1.  Prints one JSON 
     python -m ocsop_lite ablation --data DATA --out RUN3/seedS --seeds 1 --first-seed S --stream \\
         --threads 1 --resume --arms I "III (=SSC)" "III (=total)" "I (no fusion)" "I (GT boxes)" \\
         --set train.steps=200,500,400
-    python docs/chain/stage3_budget.py docs/ablation/ablation.json [BASE/seed*/ablation.json] -- \
+    python docs/chain/stage3_budget.py docs/ablation/xeon_before_round15/ablation.json [BASE/seed*/ablation.json] -- \
         RUN3/seed*/ablation.json [RUN3M/seed*/ablation.json]
 
 BASE: the shipped protocol's I and III (=SSC) for more seeds (stage3_choices.py's); RUN3M: this

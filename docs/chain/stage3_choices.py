@@ -8,7 +8,7 @@ stage 3 trains the SSC terms only) and the fusion also sees jittered ground-trut
     # RUNV/VARIANT/seedS, then
     python -m ocsop_lite ablation --data DATA --out RUNV/VARIANT/seedS --seeds 1 --first-seed S \\
         --stream --threads 1 --resume --arms I --set train.steps=200,500,200 --set KEY=VALUE ...
-    python docs/chain/stage3_choices.py docs/ablation/ablation.json [BASE/seed*/ablation.json] -- RUNV
+    python docs/chain/stage3_choices.py docs/ablation/xeon_before_round15/ablation.json [BASE/seed*/ablation.json] -- RUNV
 
 BASE: arms I and III (=SSC) of more seeds than the shipped ablation's (``ablation --arms I
 "III (=SSC)" --set train.steps=200,500,200``); a variant is compared on the seeds it has

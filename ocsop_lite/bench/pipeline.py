@@ -14,7 +14,7 @@ thread), in turn, ``--rounds`` times:
 * ``stream1``: a new scene every step, made in one DataLoader worker beside the step (the
   lite preset's SSC stream since round 15: ``train.stream_reuse`` = 1);
 * ``stream1r2``: one worker, each scene used twice (``train.stream_reuse`` = 2, the lite
-  preset's rule before round 15, with which docs/ablation was trained).
+  preset's rule before round 15, with which docs/ablation/xeon_before_round15 was trained).
 
 Per-step time: the median of the gaps between consecutive steps after the first three (the
 worker's start and the warm-up), in ms, and the mean, which is what sets a run's wall time: a

@@ -35,7 +35,7 @@ How one item is made, and how it differs from the same scene written and read ba
   cropped and area-resized as the dataset does, in grey levels: mean |difference| 3.9-5.7
   (mean 4.89), 1.7-2.8 after a 5x5 box blur; high-frequency content (the std of image - its
   3x3 mean) 11.9-22.1 against 12.5-23.1 on disk.  With the edge rays as well
-  (``cfg.train.stream_edge_rays``; the images, byte for byte, of docs/ablation and of the
+  (``cfg.train.stream_edge_rays``; the images, byte for byte, of docs/ablation/xeon_before_round15 and of the
   checkpoints shipped before round 17): 4.0-5.9 (4.82), 1.2-2.2, HF 14.3-27.0, at twice the camera's time
   (0.37 s against 0.20 s a frame, one core, medians of the twelve).  Without the prefilter: mean
   6.10, HF 22.5 (mean).  We chose the prefilter, because it gives the edge rays' mean difference
