@@ -38,9 +38,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from queue import Empty
@@ -48,6 +46,8 @@ from queue import Empty
 import nbformat
 from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
+
+from ocsop_lite.io_utils import atomic_write_bytes
 
 NOTEBOOKS = Path(__file__).resolve().parent
 WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
@@ -114,19 +114,6 @@ def changed_cells(old: nbformat.NotebookNode, new: nbformat.NotebookNode) -> lis
             if n.cell_type == "code" and o.get("outputs") != n.get("outputs")]
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def find(which: str) -> Path:
     """A notebook of ``notebooks/`` by its two-digit number or its file name."""
     stem = Path(which).name[:2]
@@ -146,7 +133,7 @@ def refresh(path: Path, timeout: int = 900, execute: bool = True) -> list[str]:
         SlicedWaitClient(executed, timeout=timeout, kernel_name="python3",
                          resources={"metadata": {"path": str(path.parent)}}).execute()
     new = normalise(executed, original)
-    write_atomic(path, stored_text(new))
+    atomic_write_bytes(path, stored_text(new).encode("utf-8"))   # temp file + rename, the usual file mode
     return changed_cells(original, new)
 
 

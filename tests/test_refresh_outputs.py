@@ -12,6 +12,8 @@ import nbformat
 import pytest
 from nbclient.exceptions import CellExecutionError
 
+from ocsop_lite.io_utils import _UMASK
+
 REPO = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("refresh_outputs", REPO / "notebooks" / "refresh_outputs.py")
 refresh_outputs = importlib.util.module_from_spec(_spec)
@@ -128,6 +130,7 @@ def test_refresh_runs_a_widget_notebook_and_stores_it_normalised(tmp_path):
     assert nb.metadata == {"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
                            "language_info": {"name": "python"}}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["99_small.ipynb"]        # no temp file left
+    assert path.stat().st_mode & 0o777 == 0o666 & ~_UMASK                          # not mkstemp's 0600
     assert refresh_outputs.refresh(path, timeout=120) == []                           # a second run: same outputs
     assert path.read_text(encoding="utf-8") == raw
 
