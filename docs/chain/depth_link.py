@@ -17,12 +17,10 @@ is still the EDD's own expected depth, trained by the depth loss but not read by
 Paired differences follow the ablation's rule (``report_tables.paired_difference``)."""
 import json
 import sys
-from pathlib import Path
 
-from runs import by_seed, paired_by_seed, scores_and_detection, summary
+from runs import by_seed, paired_by_seed, scores_and_detection, summary, xeon_ablation
 
-ROOT = Path(__file__).resolve().parents[2]
-shipped = json.load(open(ROOT / "docs" / "ablation" / "xeon_before_round15" / "ablation.json"))
+shipped = xeon_ablation()
 cut = sys.argv.index("--")
 old = [json.load(open(p)) for p in sys.argv[1:cut]]          # the lifting along the EDD, this machine
 new = [json.load(open(p)) for p in sys.argv[cut + 1:]]      # the lifting along the estimate

@@ -17,16 +17,14 @@ For scale, the shipped three-seed ablation (200 stage-3 steps, the Xeon) is quot
 from docs/ablation/xeon_before_round15/ablation.json."""
 import json
 import sys
-from pathlib import Path
 
-from runs import by_seed, paired_by_seed, scores_and_detection, summary
+from runs import by_seed, paired_by_seed, scores_and_detection, summary, xeon_ablation
 
-ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = "shipped ablation, seeds 0-2 (200 stage-3 steps, another machine)"
 docs = [json.load(open(p)) for p in sys.argv[1:]]          # one ablation.json per seed (or a merged one)
 if any(d["steps"] != docs[0]["steps"] for d in docs):
     sys.exit("long_budget.py: the ablation JSON files were run with different steps")
-shipped = json.load(open(ROOT / "docs" / "ablation" / "xeon_before_round15" / "ablation.json"))
+shipped = xeon_ablation()
 arms = ("I", "III (=SSC)", "I (no fusion)", "I (GT boxes)")
 recs = {a: by_seed(docs, a) for a in arms}
 fig = {a: {s: scores_and_detection(r) for s, r in recs[a].items()} for a in arms}

@@ -3,10 +3,22 @@ share: records of an arm by seed, mean / sample std over seeds, paired differenc
 ablation's rule (``report_tables.paired_difference``), ``scores``, the figures that
 total_budget.py and stage3_budget.py report (the others pick their own), ``detection``,
 the detector's figures of a record that stage3_budget.py and stage3_choices.py compare, and
-``scores_and_detection``, both together, which depth_link.py and bev_heights.py report."""
+``scores_and_detection``, both together, which depth_link.py and bev_heights.py report;
+``xeon_ablation``, the three-seed ablation these scripts compare with (the Xeon's, of the data
+rule before round 15), which depth_link.py, long_budget.py and stage2_budget.py read."""
+import json
 import statistics as st
+from pathlib import Path
 
 from ocsop_lite.report_tables import paired_difference
+
+XEON_ABLATION = Path(__file__).resolve().parents[2] / "docs" / "ablation" / "xeon_before_round15" / "ablation.json"
+
+
+def xeon_ablation() -> dict:
+    """docs/ablation/xeon_before_round15/ablation.json, the ablation shipped until round 18."""
+    with open(XEON_ABLATION) as f:
+        return json.load(f)
 
 
 def scores(r) -> dict:

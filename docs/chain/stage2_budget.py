@@ -12,13 +12,11 @@ one thing, the number of stage-2 steps.  Paired differences follow the ablation'
 has the same sign."""
 import json
 import sys
-from pathlib import Path
 
-from runs import by_seed, summary
+from runs import by_seed, summary, xeon_ablation
 from runs import paired as paired_figures
 
-ROOT = Path(__file__).resolve().parents[2]
-old = json.load(open(ROOT / "docs" / "ablation" / "xeon_before_round15" / "ablation.json"))
+old = xeon_ablation()
 new = [json.load(open(p)) for p in sys.argv[1:]]
 
 
