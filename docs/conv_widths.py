@@ -18,22 +18,25 @@ Last, it times the U-Net stage itself (``model.unet.encode`` + ``decode`` on tha
 eval, as `bench`'s "unet" stage) and profiles it by op, so that the time outside convolutions
 shows beside the convolutions' own.
 
-    python docs/conv_widths.py docs/conv_widths_r19_amd.json
+    python docs/conv_widths.py docs/conv_widths_r19_amd_1.json
 
 Times are warm medians (`ocsop_lite.bench.measure.time_ms`); run it on a quiet machine.
 """
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 
-import math
-
 import torch
+import torch.nn.functional as F
+from torch.profiler import profile
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from ocsop_lite.bench.measure import cpu_name, machine_ceilings, time_ms
+from ocsop_lite.bench.workload import Workload
+from ocsop_lite.config import get_config
 from ocsop_lite.io_utils import atomic_write_text
 
 WIDTHS = (8, 16, 24, 32, 48, 64, 96, 128)
@@ -42,24 +45,31 @@ KERNELS = {"3x3x3": (3, 3, 3), "1x1x3": (1, 1, 3)}
 LITE_WIDTH = {"lifting 64x64x8": 16, "half 32x32x4": 32, "latent 16x16x2": 96}   # unet.channels of the lite preset
 
 
-def one(c: int, grid: tuple[int, int, int], k: tuple[int, int, int], reps: int) -> dict:
+def time_conv(conv, x: torch.Tensor, w: torch.Tensor, flops: float, ceiling: float, reps: int) -> dict:
+    """``conv(x, w)`` timed forward (no grad) and forward + backward (input and weight gradients);
+    GFLOP/s and shares of ``ceiling`` (forward + backward counts 3x the forward's ``flops``)."""
     dev = torch.device("cpu")
-    conv = torch.nn.Conv3d(c, c, k, padding=tuple(s // 2 for s in k), bias=False)
-    x = torch.randn(1, c, *grid)                                   # (1, C, X, Y, Z)
-    flops = 2 * c * c * k[0] * k[1] * k[2] * grid[0] * grid[1] * grid[2]
     with torch.no_grad():
-        fwd = time_ms(lambda: conv(x), device=dev, reps=reps, warmup=3)["median"]
-    xg = x.clone().requires_grad_(True)
-    g = torch.randn(1, c, *grid)
+        fwd = time_ms(lambda: conv(x, w), device=dev, reps=reps, warmup=3)["median"]
+        g = torch.randn(conv(x, w).shape)                          # the output's gradient
+    xg, wg = x.clone().requires_grad_(True), w.clone().requires_grad_(True)
 
     def step():
-        conv.zero_grad(set_to_none=True)
-        xg.grad = None
-        conv(xg).backward(g)
+        xg.grad = wg.grad = None
+        conv(xg, wg).backward(g)
 
     both = time_ms(step, device=dev, reps=reps, warmup=3)["median"]
-    return {"width": c, "fwd_ms": fwd, "fwd_bwd_ms": both, "gflop_fwd": flops / 1e9,
-            "fwd_gflops": flops / fwd / 1e6, "fwd_bwd_gflops": 3 * flops / both / 1e6}
+    return {"fwd_ms": fwd, "fwd_bwd_ms": both, "gflop_fwd": flops / 1e9,
+            "fwd_gflops": flops / fwd / 1e6, "fwd_bwd_gflops": 3 * flops / both / 1e6,
+            "fwd_share": flops / fwd / 1e6 / ceiling, "fwd_bwd_share": 3 * flops / both / 1e6 / ceiling}
+
+
+def one(c: int, grid: tuple[int, int, int], k: tuple[int, int, int], ceiling: float, reps: int) -> dict:
+    """One Conv3d(c, c, k) (no bias, 'same' padding) on a (1, c, *grid) input."""
+    pad = tuple(s // 2 for s in k)
+    x, w = torch.randn(1, c, *grid), torch.randn(c, c, *k) * 0.1   # (1, C, X, Y, Z), (C, C, kx, ky, kz)
+    flops = 2 * c * c * math.prod(k) * math.prod(grid)
+    return {"width": c, **time_conv(lambda xx, ww: F.conv3d(xx, ww, padding=pad), x, w, flops, ceiling, reps)}
 
 
 class _Convs(TorchDispatchMode):
@@ -79,13 +89,8 @@ class _Convs(TorchDispatchMode):
         return out
 
 
-def lite_model_convs(ceiling: float, reps: int) -> list[dict]:
-    """Every convolution of one lite stage-3 forward (setting I, bench's workload), timed alone."""
-    from ocsop_lite.bench.workload import Workload
-    from ocsop_lite.config import get_config
-
-    dev = torch.device("cpu")
-    w = Workload(get_config("lite"), dev)
+def lite_model_convs(w, ceiling: float, reps: int) -> list[dict]:
+    """Every convolution of one lite stage-3 forward of ``w`` (bench's Workload, setting I), timed alone."""
     rec = _Convs()
     with torch.no_grad(), rec:
         w.model(w.batch, stage=3)
@@ -97,34 +102,17 @@ def lite_model_convs(ceiling: float, reps: int) -> list[dict]:
         # FLOPs: 2 per multiply-add; a transposed conv's are counted over its input, a conv's over its output
         flops = 2 * math.prod(c["inp"] if c["transposed"] else c["out"]) * math.prod(k[1:])
 
-        def conv(xx, ww):
+        def conv(xx, ww, c=c, b=b):
             return torch.ops.aten.convolution(xx, ww, b, c["stride"], c["pad"], c["dil"], c["transposed"],
                                               c["opad"], c["groups"])
 
-        with torch.no_grad():
-            fwd = time_ms(lambda: conv(x, wt), device=dev, reps=reps, warmup=3)["median"]
-        xg, wg, g = x.clone().requires_grad_(True), wt.clone().requires_grad_(True), torch.randn(c["out"])
-
-        def step():
-            xg.grad = wg.grad = None
-            conv(xg, wg).backward(g)
-
-        both = time_ms(step, device=dev, reps=reps, warmup=3)["median"]
-        c.update(dims=len(k) - 2, gflop_fwd=flops / 1e9, fwd_ms=fwd, fwd_bwd_ms=both,
-                 fwd_share=flops / fwd / 1e6 / ceiling, fwd_bwd_share=3 * flops / both / 1e6 / ceiling)
-        rows.append(c)
+        rows.append({**c, "dims": len(k) - 2, **time_conv(conv, x, wt, flops, ceiling, reps)})
     return rows
 
 
-def unet_stage(reps: int) -> dict:
-    """The U-Net stage's forward (median ms) and its profile: self ms of each op (and input shapes)."""
-    from torch.profiler import profile
-
-    from ocsop_lite.bench.workload import Workload
-    from ocsop_lite.config import get_config
-
+def unet_stage(w, reps: int) -> dict:
+    """The U-Net stage's forward of ``w`` (median ms) and its profile: self ms of each op (and input shapes)."""
     dev = torch.device("cpu")
-    w = Workload(get_config("lite"), dev)
     x = w.stage_inputs()["unet"][0][0]                              # F3D (1, 16, 64, 64, 8)
     u = w.model.unet
 
@@ -159,14 +147,12 @@ def main(out: str, reps: int = 9) -> None:
     for gname, grid in GRIDS.items():
         for kname, k in KERNELS.items():
             for c in WIDTHS:
-                r = one(c, grid, k, reps)
-                r.update(grid=gname, kernel=kname,
-                         fwd_share=r["fwd_gflops"] / ceil["conv3d_gflops"],
-                         fwd_bwd_share=r["fwd_bwd_gflops"] / ceil["conv3d_gflops"])
+                r = {**one(c, grid, k, ceil["conv3d_gflops"], reps), "grid": gname, "kernel": kname}
                 rows.append(r)
                 print(f"{gname:16s} {kname} c={c:3d}  fwd {r['fwd_ms']:8.2f} ms {r['fwd_share']:6.1%}"
                       f"   fwd+bwd {r['fwd_bwd_ms']:8.2f} ms {r['fwd_bwd_share']:6.1%}", flush=True)
-    model_rows = lite_model_convs(ceil["conv3d_gflops"], reps)
+    w = Workload(get_config("lite"), torch.device("cpu"))          # the model both parts below read
+    model_rows = lite_model_convs(w, ceil["conv3d_gflops"], reps)
     summary = {}
     for dims in (2, 3):
         rr = [r for r in model_rows if r["dims"] == dims]
@@ -178,7 +164,7 @@ def main(out: str, reps: int = 9) -> None:
         print(f"lite model, {dims}D convolutions: {len(rr)}, {gf:.3f} GFLOP, forward {tf:.1f} ms "
               f"({summary[f'{dims}d']['fwd_share']:.0%}), forward + backward {tb:.1f} ms "
               f"({summary[f'{dims}d']['fwd_bwd_share']:.0%})", flush=True)
-    unet = unet_stage(reps)
+    unet = unet_stage(w, reps)
     print(f"U-Net stage forward {unet['forward_ms']:.1f} ms; profiled {unet['profiled_self_ms']:.1f} ms, of which "
           f"convolution ops {unet['convolution_self_ms']:.1f} ms; largest: "
           + ", ".join(f"{r['op']} {r['self_ms']:.1f}" for r in unet["top_shaped"][:4]), flush=True)
